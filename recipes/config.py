@@ -1,0 +1,130 @@
+"""Typed configuration of the DDPG+HER recipe (every field is a CLI flag; see ``--help``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass
+class EnvConfig:
+    task: Literal["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4"] = "FetchPush-v4"
+    """gymnasium-robotics Fetch task id."""
+    num_envs: int = 2
+    """Training envs stepped together; episodes per cycle = num_envs * episodes_per_env (baselines' rollout_batch_size=2)."""
+    parallel: bool = False
+    """Step the training envs in worker processes (ParallelEnv) instead of in this process (SerialEnv)."""
+    max_episode_steps: int = 50
+    """Episode length T; must equal the task's time limit (50 on Fetch), checked at start."""
+
+
+@dataclass
+class HERConfig:
+    strategy: Literal["future", "final", "episode"] = "future"
+    """Hindsight goal strategy."""
+    k: float = 4.0
+    """Relabelled-to-original ratio; relabel probability 1 - 1/(1+k). 0 disables HER."""
+
+
+@dataclass
+class AgentConfig:
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden layer widths of actor and critic (ReLU)."""
+    gamma: float = 0.98
+    """Discount factor."""
+    polyak: float = 0.95
+    """Target update: target <- polyak * target + (1 - polyak) * online, once per cycle."""
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actor."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic."""
+    weight_decay: float = 0.0
+    """L2 weight regularisation (Adam weight_decay) on both networks (the paper: 5e-3)."""
+    action_l2: float = 1.0
+    """Weight of the actor's action penalty mean (pi / max_u)^2."""
+    clip_target: bool = True
+    """Clip critic targets to [-1/(1-gamma), 0]."""
+    norm_eps: float = 0.01
+    """Lower bound on the normaliser std."""
+    norm_clip: float = 5.0
+    """Normalised inputs are clipped to +-norm_clip."""
+
+
+@dataclass
+class ExploreConfig:
+    noise: Literal["gaussian", "uniform"] = "gaussian"
+    """Action noise: gaussian (baselines) or uniform (the paper)."""
+    noise_scale: float = 0.2
+    """Noise std (gaussian) or half-width (uniform), as a fraction of the action range's half-width."""
+    random_eps: float = 0.3
+    """Probability of a uniformly random action at each step."""
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 50
+    """Number of epochs (each: `cycles` cycles, then an evaluation)."""
+    cycles: int = 50
+    """Cycles per epoch (each: collect episodes, `updates_per_cycle` updates, one target update)."""
+    episodes_per_env: int = 1
+    """Episodes collected by each training env per cycle."""
+    updates_per_cycle: int = 40
+    """Gradient steps per cycle (baselines' n_batches)."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity in transitions."""
+    target_success: float | None = None
+    """Stop after the first epoch whose eval/success_rate reaches this value (None: run all epochs)."""
+    seed: int = 0
+    """Seed of torch and of the envs."""
+    threads: int = 1
+    """torch intra-op threads."""
+
+
+@dataclass
+class EvalConfig:
+    n_test_rollouts: int = 10
+    """Deterministic evaluation episodes per epoch."""
+    num_envs: int = 10
+    """Evaluation envs stepped together."""
+
+
+@dataclass
+class LogConfig:
+    tracking_uri: str | None = None
+    """MLflow tracking URI; default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory."""
+    experiment: str | None = None
+    """MLflow experiment name; default: the task id."""
+    run_name: str | None = None
+    """MLflow run name; default: '<method>-<task>-s<seed>'."""
+    method: str = "her"
+    """Method tag logged with the run (her = DDPG+HER without demonstrations)."""
+    out_dir: str = "runs"
+    """Local directory for checkpoints (one sub-directory per run)."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+
+@dataclass
+class Config:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    her: HERConfig = field(default_factory=HERConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    explore: ExploreConfig = field(default_factory=ExploreConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+
+def flatten(cfg, prefix: str = "") -> dict[str, object]:
+    """``{"env.task": ..., "agent.hidden": ...}`` for every leaf field (MLflow params)."""
+    out: dict[str, object] = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(flatten(value, f"{prefix}{f.name}."))
+        else:
+            out[f"{prefix}{f.name}"] = value
+    return out

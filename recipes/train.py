@@ -1,0 +1,211 @@
+"""DDPG + HER on a Fetch task, tracked in MLflow.
+
+    python -m recipes.train push-baselines                      # FetchPush-v4, baselines' defaults
+    python -m recipes.train reach-baselines --train.epochs 5    # any field can be overridden
+    python -m recipes.train push-paper --help                   # every option, documented
+
+Reads top to bottom: build the env, networks, loss, buffer and collector from the config, then
+for each epoch: cycles of (collect episodes -> write them to the HER buffer -> update the
+normalisers -> gradient steps -> target update), an evaluation, a checkpoint and MLflow metrics.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import mlflow
+import torch
+import tqdm
+import tyro
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from recipes.config import Config, flatten
+from recipes.presets import presets
+from torchrl_demo.data import HERSampler
+from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
+from torchrl_demo.modules import GoalExploration, make_actor_critic
+from torchrl_demo.objectives import GoalDDPGLoss
+from torchrl_demo.trainers import (
+    DDPGOptimizers,
+    evaluate,
+    final_step_success,
+    save_checkpoint,
+    split_episodes,
+    update,
+    update_normalizers,
+)
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+
+
+@dataclass
+class Components:
+    env: object
+    eval_env: object
+    policy: object
+    explore_policy: object
+    loss: GoalDDPGLoss
+    optim: DDPGOptimizers
+    sampler: HERSampler
+    buffer: TensorDictReplayBuffer
+    collector: Collector
+
+
+def build(cfg: Config) -> Components:
+    """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
+    torch.manual_seed(cfg.train.seed)
+    torch.set_num_threads(cfg.train.threads)
+    env = make_fetch_env(cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel, seed=cfg.train.seed)
+    _check_episode_length(cfg)
+    eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=cfg.train.seed + 100_000)
+    action_spec = env.action_spec_unbatched
+    obs_spec = env.observation_spec_unbatched
+    policy, actor, critic = make_actor_critic(
+        obs_spec["observation"].shape[-1],
+        obs_spec["desired_goal"].shape[-1],
+        action_spec.space.low,
+        action_spec.space.high,
+        hidden=cfg.agent.hidden,
+        norm_eps=cfg.agent.norm_eps,
+        norm_clip=cfg.agent.norm_clip,
+    )
+    exploration = GoalExploration(
+        action_spec.space.low,
+        action_spec.space.high,
+        noise=cfg.explore.noise,
+        noise_scale=cfg.explore.noise_scale,
+        random_eps=cfg.explore.random_eps,
+    )
+    explore_policy = TensorDictSequential(policy, exploration)
+    loss = GoalDDPGLoss(
+        actor, critic, gamma=cfg.agent.gamma, clip_target=cfg.agent.clip_target, action_l2=cfg.agent.action_l2
+    )
+    optim = DDPGOptimizers.adam(
+        loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay
+    )
+    sampler = HERSampler(fetch_reward_fn(cfg.env.task), strategy=cfg.her.strategy, k=cfg.her.k)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size
+    )
+    frames = cfg.env.num_envs * cfg.train.episodes_per_env * cfg.env.max_episode_steps
+    collector = Collector(
+        env,
+        explore_policy,
+        frames_per_batch=frames,
+        total_frames=frames * cfg.train.cycles * cfg.train.epochs,
+    )
+    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector)
+
+
+def _check_episode_length(cfg: Config) -> None:
+    import gymnasium as gym
+
+    limit = gym.spec(cfg.env.task).max_episode_steps
+    if limit != cfg.env.max_episode_steps:
+        raise ValueError(
+            f"env.max_episode_steps={cfg.env.max_episode_steps} but {cfg.env.task} is truncated after "
+            f"{limit} steps; set --env.max-episode-steps {limit}."
+        )
+
+
+def main(cfg: Config) -> dict:
+    """Trains, logs to MLflow, and returns a summary (final/best success, env steps, run id)."""
+    c = build(cfg)
+    uri = cfg.log.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_experiment(cfg.log.experiment or cfg.env.task)
+    run_name = cfg.log.run_name or f"{cfg.log.method}-{cfg.env.task}-s{cfg.train.seed}"
+    T = cfg.env.max_episode_steps
+    history: list[dict] = []
+    with mlflow.start_run(run_name=run_name) as run:
+        mlflow.set_tags({"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed})
+        mlflow.log_params({k: str(v) for k, v in flatten(cfg).items()})
+        ckpt = Path(cfg.log.out_dir) / run.info.run_id / "checkpoint.pt"
+        env_steps = updates = 0
+        start = time.perf_counter()
+        bar = tqdm.trange(cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
+        batches = iter(c.collector)
+        best = -1.0
+        for epoch in bar:
+            t_epoch = time.perf_counter()
+            train_success, terms = [], []
+            for _ in range(cfg.train.cycles):
+                # collect: num_envs * episodes_per_env whole episodes with the exploring policy
+                episodes = split_episodes(next(batches))
+                env_steps += episodes.shape[0]
+                train_success.append(final_step_success(episodes))
+                # write, then refresh the normalisers from HER-relabelled samples of the new episodes
+                c.buffer.extend(episodes)
+                update_normalizers(c.loss.actor, c.sampler, episodes)
+                # learn: n gradient steps on relabelled batches, then one target update
+                terms.append(update(c.loss, c.optim, c.buffer, cfg.train.updates_per_cycle, polyak=cfg.agent.polyak))
+                updates += cfg.train.updates_per_cycle
+                c.collector.update_policy_weights_()
+            ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T)
+            elapsed = time.perf_counter() - start
+            metrics = {
+                "eval/success_rate": ev["success_rate"],
+                "eval/return": ev["return"],
+                "train/success_rate": sum(train_success) / len(train_success),
+                "train/env_steps": env_steps,
+                "train/updates": updates,
+                "train/epoch": epoch + 1,
+                "time/steps_per_second": env_steps / elapsed,
+                "time/epoch_seconds": time.perf_counter() - t_epoch,
+                "time/elapsed_seconds": elapsed,
+            }
+            for key in terms[0]:
+                mean = sum(t[key] for t in terms) / len(terms)
+                name = f"loss/{key[5:]}" if key.startswith("loss_") else f"train/{key}"
+                metrics[name] = mean
+            mlflow.log_metrics(metrics, step=env_steps)
+            history.append(metrics)
+            extra = {"epoch": epoch + 1, "env_steps": env_steps, "updates": updates, "config": flatten(cfg)}
+            save_checkpoint(ckpt, loss=c.loss, optim=c.optim, extra=extra)
+            if ev["success_rate"] > best:
+                best = ev["success_rate"]
+                save_checkpoint(ckpt.with_name("best.pt"), loss=c.loss, optim=c.optim, extra=extra)
+            bar.set_postfix(
+                success=f"{ev['success_rate']:.2f}", steps=env_steps, sps=f"{metrics['time/steps_per_second']:.0f}"
+            )
+            if cfg.train.target_success is not None and ev["success_rate"] >= cfg.train.target_success:
+                break
+        mlflow.log_artifact(str(ckpt), artifact_path="checkpoints")
+        mlflow.log_artifact(str(ckpt.with_name("best.pt")), artifact_path="checkpoints")
+        c.collector.shutdown()
+        c.eval_env.close()
+        summary = {
+            "run_id": run.info.run_id,
+            "tracking_uri": uri,
+            "final_success": history[-1]["eval/success_rate"],
+            "best_success": best,
+            "env_steps": env_steps,
+            "updates": updates,
+            "epochs": len(history),
+            "wall_seconds": time.perf_counter() - start,
+            "history": history,
+        }
+    return summary
+
+
+def cli(args: list[str] | None = None) -> Config:
+    return tyro.extras.overridable_config_cli(presets(), args=args, description=__doc__)
+
+
+if __name__ == "__main__":
+    cfg = cli()
+    summary = main(cfg)
+    uri = summary["tracking_uri"]
+    print(
+        f"run {summary['run_id']}: final eval/success_rate={summary['final_success']:.3f} "
+        f"(best {summary['best_success']:.3f}) after {summary['env_steps']} env steps, "
+        f"{summary['updates']} updates, {summary['wall_seconds']:.0f} s"
+    )
+    store = uri[len("sqlite:///"):] if uri.startswith("sqlite:///") else None
+    if store is not None:
+        print(f"Browse it: mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000")

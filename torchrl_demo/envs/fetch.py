@@ -1,0 +1,192 @@
+"""TorchRL environments for the gymnasium-robotics Fetch tasks.
+
+:class:`FetchEnv` steps one or several gymnasium Fetch envs in-process and returns one
+TensorDict per step. It exists because ``SerialEnv(n, GymEnv(...))`` costs about 3 ms of
+TorchRL bookkeeping per sub-env step on our 2-core machines, i.e. more than the MuJoCo
+simulation itself (about 1-2 ms); a batched ``EnvBase`` pays that bookkeeping once per batch.
+For multi-process stepping, wrap unbatched copies in ``ParallelEnv`` (``make_fetch_env(...,
+parallel=True)``) or give them to a multi-worker collector.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase, ParallelEnv
+
+from torchrl_demo.envs.rewards import SparseGoalReward
+
+__all__ = ["FETCH_TASKS", "FetchEnv", "make_fetch_env", "fetch_reward_fn"]
+
+FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4")
+_OBS_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+def _register() -> None:
+    # Every process that builds a Fetch env must register gymnasium-robotics' ids.
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+
+
+def _check_task(task: str) -> None:
+    if task not in FETCH_TASKS:
+        raise ValueError(f"Unknown Fetch task {task!r}; expected one of {FETCH_TASKS}.")
+
+
+class FetchEnv(EnvBase):
+    """A gymnasium-robotics Fetch task as a TorchRL env, optionally batched in-process.
+
+    Args:
+        task: one of :data:`FETCH_TASKS`.
+
+    Keyword Args:
+        num_envs: ``None`` for one unbatched env (batch size ``[]``), or ``n`` copies stepped in
+            this process (batch size ``[n]``).
+        device: device of the returned tensors.
+
+    Entries (float32; also under ``"next"``): ``observation``, ``achieved_goal``,
+    ``desired_goal``, ``is_success`` (``info["is_success"]``); ``reward`` ``[..., 1]``;
+    ``done``/``terminated``/``truncated`` ``[..., 1]``. Episodes are truncated by gymnasium's
+    ``TimeLimit`` (50 steps) and never terminated. ``set_seed(s)`` seeds copy ``i`` with ``s + i``
+    at its next reset. ``gym_envs`` gives the underlying gymnasium envs (``.unwrapped`` for
+    ``compute_reward`` and the MuJoCo model/data).
+    """
+
+    def __init__(self, task: str, *, num_envs: int | None = None, device: str | torch.device = "cpu"):
+        _check_task(task)
+        if num_envs is not None and num_envs < 1:
+            raise ValueError(f"FetchEnv: num_envs must be None or >= 1, got {num_envs}.")
+        import gymnasium as gym
+
+        _register()
+        self.task = task
+        self._batched = num_envs is not None
+        n = num_envs or 1
+        super().__init__(device=device, batch_size=torch.Size([n]) if self._batched else torch.Size([]))
+        self.gym_envs = [gym.make(task) for _ in range(n)]
+        self.max_episode_steps = self.gym_envs[0].spec.max_episode_steps
+        self._seeds: list[int | None] = [None] * n
+        space = self.gym_envs[0].observation_space
+        self._dims = {key: int(space[key].shape[0]) for key in _OBS_KEYS}
+        self._last = {key: np.zeros((n, d), dtype=np.float32) for key, d in self._dims.items()}
+        self._last_success = np.zeros(n, dtype=np.float32)
+        self._make_specs()
+
+    def _make_specs(self) -> None:
+        bs, dev = self.batch_size, self.device
+        obs = {key: Unbounded(shape=(*bs, d), dtype=torch.float32, device=dev) for key, d in self._dims.items()}
+        obs["is_success"] = Unbounded(shape=bs, dtype=torch.float32, device=dev)
+        self.observation_spec = Composite(obs, shape=bs, device=dev)
+        act = self.gym_envs[0].action_space
+        self.action_spec = Bounded(
+            low=torch.as_tensor(act.low, dtype=torch.float32).expand(*bs, -1),
+            high=torch.as_tensor(act.high, dtype=torch.float32).expand(*bs, -1),
+            shape=(*bs, act.shape[0]),
+            dtype=torch.float32,
+            device=dev,
+        )
+        self.reward_spec = Unbounded(shape=(*bs, 1), dtype=torch.float32, device=dev)
+        flag = lambda: Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev)  # noqa: E731
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=bs, device=dev)
+
+    def _store(self, i: int, obs: dict, success: float) -> None:
+        for key in _OBS_KEYS:
+            self._last[key][i] = obs[key]
+        self._last_success[i] = success
+
+    def _out(self, extra: dict) -> TensorDictBase:
+        data = {key: torch.from_numpy(self._last[key].copy()) for key in _OBS_KEYS}
+        data["is_success"] = torch.from_numpy(self._last_success.copy())
+        data.update(extra)
+        if not self._batched:
+            data = {key: value[0] for key, value in data.items()}
+        return TensorDict(data, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        n = len(self.gym_envs)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        which = range(n) if mask is None else mask.reshape(n, -1).any(-1).nonzero().reshape(-1).tolist()
+        for i in which:
+            obs, info = self.gym_envs[i].reset(seed=self._seeds[i])
+            self._seeds[i] = None
+            self._store(i, obs, float(info.get("is_success", 0.0)))
+        false = torch.zeros(n, 1, dtype=torch.bool)
+        return self._out({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        n = len(self.gym_envs)
+        action = tensordict.get("action").detach().to("cpu", torch.float64).reshape(n, -1).numpy()
+        reward = np.empty((n, 1), dtype=np.float32)
+        terminated = np.empty((n, 1), dtype=bool)
+        truncated = np.empty((n, 1), dtype=bool)
+        for i, env in enumerate(self.gym_envs):
+            obs, r, term, trunc, info = env.step(action[i])
+            self._store(i, obs, float(info["is_success"]))
+            reward[i], terminated[i], truncated[i] = r, term, trunc
+        term_t, trunc_t = torch.from_numpy(terminated), torch.from_numpy(truncated)
+        return self._out(
+            {"reward": torch.from_numpy(reward), "terminated": term_t, "truncated": trunc_t, "done": term_t | trunc_t}
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            return
+        self._seeds = [seed + i for i in range(len(self.gym_envs))]
+        for i, env in enumerate(self.gym_envs):
+            env.action_space.seed(seed + i)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for env in self.gym_envs:
+            env.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def make_fetch_env(
+    task: str,
+    *,
+    num_envs: int = 1,
+    parallel: bool = False,
+    seed: int | None = None,
+    device: str = "cpu",
+) -> EnvBase:
+    """Builds a batched TorchRL env (batch size ``[num_envs]``) for a Fetch task.
+
+    Args:
+        task: one of :data:`FETCH_TASKS`.
+        num_envs: number of copies.
+        parallel: step each copy in its own worker process (``ParallelEnv`` of unbatched
+            :class:`FetchEnv`); otherwise one in-process :class:`FetchEnv` steps them in turn.
+        seed: copy ``i`` is seeded with ``seed + i``.
+        device: device of the env outputs.
+    """
+    _check_task(task)
+    if num_envs < 1:
+        raise ValueError(f"make_fetch_env: num_envs must be >= 1, got {num_envs}.")
+    if parallel:
+        env: EnvBase = ParallelEnv(num_envs, functools.partial(FetchEnv, task, device=device), mp_start_method="spawn")
+    else:
+        env = FetchEnv(task, num_envs=num_envs, device=device)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def fetch_reward_fn(task: str) -> SparseGoalReward:
+    """The goal reward of a Fetch task (sparse, threshold from the env: 5 cm)."""
+    _check_task(task)
+    import gymnasium as gym
+
+    _register()
+    env = gym.make(task)
+    try:
+        if getattr(env.unwrapped, "reward_type", "sparse") != "sparse":
+            raise ValueError(f"{task} uses a dense reward; SparseGoalReward reproduces sparse rewards only.")
+        return SparseGoalReward(float(env.unwrapped.distance_threshold))
+    finally:
+        env.close()

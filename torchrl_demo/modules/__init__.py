@@ -1,0 +1,7 @@
+"""Networks, the in-network normaliser and exploration."""
+
+from torchrl_demo.modules.exploration import NOISE_TYPES, GoalExploration
+from torchrl_demo.modules.networks import GoalActor, GoalCritic, make_actor_critic, mlp
+from torchrl_demo.modules.normalizer import RunningNormalizer
+
+__all__ = ["GoalActor", "GoalCritic", "GoalExploration", "NOISE_TYPES", "RunningNormalizer", "make_actor_critic", "mlp"]

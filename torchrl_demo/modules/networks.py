@@ -1,0 +1,108 @@
+"""Goal-conditioned actor and critic MLPs with in-network normalisation."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_demo.modules.normalizer import RunningNormalizer
+
+__all__ = ["mlp", "GoalActor", "GoalCritic", "make_actor_critic"]
+
+
+def mlp(in_dim: int, out_dim: int, hidden: Sequence[int]) -> nn.Sequential:
+    """``Linear-ReLU`` blocks of widths ``hidden`` followed by a linear output layer."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class _ActionScale(nn.Module):
+    def __init__(self, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        if not bool((high > low).all()):
+            raise ValueError(f"Action bounds must satisfy high > low, got low={low.tolist()}, high={high.tolist()}.")
+        self.register_buffer("center", (high + low) / 2)
+        self.register_buffer("half_range", (high - low) / 2)
+
+
+class GoalActor(nn.Module):
+    """``pi(s, g) = center + half_range * tanh(net([norm_o(s), norm_g(g)]))``.
+
+    The normalisers are submodules (saved with the actor) and are shared, by reference, with the
+    critic and the target networks built by :meth:`target_copy`.
+    """
+
+    def __init__(self, net: nn.Module, obs_norm: RunningNormalizer, goal_norm: RunningNormalizer, scale: _ActionScale):
+        super().__init__()
+        self.net, self.obs_norm, self.goal_norm, self.scale = net, obs_norm, goal_norm, scale
+
+    def forward(self, observation: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([self.obs_norm(observation), self.goal_norm(desired_goal)], -1)
+        return self.scale.center + self.scale.half_range * torch.tanh(self.net(x))
+
+    def target_copy(self) -> "GoalActor":
+        """A copy with its own ``net`` weights and the same normalisers (baselines' target nets)."""
+        net = _clone_net(self.net)
+        return GoalActor(net, self.obs_norm, self.goal_norm, self.scale)
+
+
+class GoalCritic(nn.Module):
+    """``Q(s, g, a) = net([norm_o(s), norm_g(g), (a - center) / half_range])``, shape ``[..., 1]``."""
+
+    def __init__(self, net: nn.Module, obs_norm: RunningNormalizer, goal_norm: RunningNormalizer, scale: _ActionScale):
+        super().__init__()
+        self.net, self.obs_norm, self.goal_norm, self.scale = net, obs_norm, goal_norm, scale
+
+    def forward(self, observation: torch.Tensor, desired_goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        a = (action - self.scale.center) / self.scale.half_range
+        return self.net(torch.cat([self.obs_norm(observation), self.goal_norm(desired_goal), a], -1))
+
+    def target_copy(self) -> "GoalCritic":
+        return GoalCritic(_clone_net(self.net), self.obs_norm, self.goal_norm, self.scale)
+
+
+def _clone_net(net: nn.Module) -> nn.Module:
+    import copy
+
+    clone = copy.deepcopy(net)
+    for p in clone.parameters():
+        p.requires_grad_(False)
+    return clone
+
+
+def make_actor_critic(
+    obs_dim: int,
+    goal_dim: int,
+    action_low: torch.Tensor,
+    action_high: torch.Tensor,
+    *,
+    hidden: Sequence[int] = (256, 256, 256),
+    norm_eps: float = 0.01,
+    norm_clip: float = 5.0,
+    observation_key: str = "observation",
+    goal_key: str = "desired_goal",
+    action_key: str = "action",
+) -> tuple[TensorDictModule, GoalActor, GoalCritic]:
+    """Builds the actor and critic (sharing one pair of normalisers).
+
+    Returns ``(policy, actor, critic)``: ``policy`` is the actor as a ``TensorDictModule``
+    (``[observation, desired_goal] -> action``) for envs and collectors; ``actor``/``critic`` are
+    the plain modules used by :class:`~torchrl_demo.objectives.GoalDDPGLoss`.
+    """
+    action_low = torch.as_tensor(action_low, dtype=torch.float32)
+    action_dim = action_low.numel()
+    obs_norm = RunningNormalizer(obs_dim, eps=norm_eps, clip=norm_clip)
+    goal_norm = RunningNormalizer(goal_dim, eps=norm_eps, clip=norm_clip)
+    scale = _ActionScale(action_low, action_high)
+    actor = GoalActor(mlp(obs_dim + goal_dim, action_dim, hidden), obs_norm, goal_norm, scale)
+    critic = GoalCritic(mlp(obs_dim + goal_dim + action_dim, 1, hidden), obs_norm, goal_norm, scale)
+    policy = TensorDictModule(actor, in_keys=[observation_key, goal_key], out_keys=[action_key])
+    return policy, actor, critic

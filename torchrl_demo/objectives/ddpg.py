@@ -1,0 +1,142 @@
+"""DDPG for goal-conditioned tasks as in openai/baselines ``her`` (the code path of Nair et al.)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch.func import functional_call
+from torchrl.objectives import LossModule
+
+from torchrl_demo.modules.networks import GoalActor, GoalCritic
+
+__all__ = ["GoalDDPGLoss"]
+
+
+class GoalDDPGLoss(LossModule):
+    """DDPG loss with target actor and critic, clipped targets and an action L2 penalty.
+
+    Critic: ``y = clip(r_t + gamma * (1 - terminated) * Q'(s_{t+1}, g, pi'(s_{t+1}, g)),
+    -1/(1-gamma), 0)`` with ``r_t = r(ag(s_{t+1}), g)`` as stored (or relabelled by HER), and
+    ``loss_value = mean (y - Q(s_t, g, a_t))^2``. Time-limit truncation is *not* a terminal state:
+    the target bootstraps through it (Fetch episodes are only truncated), as baselines does.
+
+    Actor: ``loss_actor = -mean Q(s, g, pi(s, g)) + action_l2 * mean (pi / max_u)^2``, with the
+    critic's weights detached (the actor loss never moves the critic). Both terms can be summed
+    and back-propagated at once.
+
+    Targets are explicit copies of the networks (sharing the normalisers); update them with
+    :meth:`update_targets` (``polyak = 0.95`` is baselines', i.e. TorchRL's ``tau = 0.05``).
+
+    Args:
+        actor: a :class:`~torchrl_demo.modules.GoalActor`.
+        critic: a :class:`~torchrl_demo.modules.GoalCritic`.
+
+    Keyword Args:
+        gamma: discount.
+        clip_target: clip targets to ``[-1/(1-gamma), 0]`` (valid for rewards in ``[-1, 0]``).
+        action_l2: weight of the action penalty.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by the loss.
+
+        Attributes:
+            observation: the observation entry (``next`` is prepended for ``s_{t+1}``).
+            desired_goal: the goal entry, read at ``t`` and under ``next``.
+            action: the action taken at ``t``.
+            reward: reward of the transition.
+            terminated: true terminal states (no bootstrap); truncation is ignored on purpose.
+        """
+
+        observation: NestedKey = "observation"
+        desired_goal: NestedKey = "desired_goal"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        terminated: NestedKey = ("next", "terminated")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor: GoalActor,
+        critic: GoalCritic,
+        *,
+        gamma: float = 0.98,
+        clip_target: bool = True,
+        action_l2: float = 1.0,
+    ):
+        super().__init__()
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"GoalDDPGLoss: gamma must be in (0, 1), got {gamma!r}.")
+        if action_l2 < 0:
+            raise ValueError(f"GoalDDPGLoss: action_l2 must be >= 0, got {action_l2!r}.")
+        self._set_deprecated_ctor_keys()
+        self.actor = actor
+        self.critic = critic
+        self.target_actor = actor.target_copy()
+        self.target_critic = critic.target_copy()
+        self.gamma = float(gamma)
+        self.clip_target = bool(clip_target)
+        self.action_l2 = float(action_l2)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def _next(self, key: NestedKey) -> tuple:
+        return ("next",) + ((key,) if isinstance(key, str) else tuple(key))
+
+    def value_target(self, td: TensorDictBase) -> torch.Tensor:
+        """``y_t`` for each row, shape ``[B, 1]`` (no gradient)."""
+        k = self.tensor_keys
+        with torch.no_grad():
+            obs_next = td.get(self._next(k.observation))
+            goal_next = td.get(self._next(k.desired_goal))
+            q_next = self.target_critic(obs_next, goal_next, self.target_actor(obs_next, goal_next))
+            reward = td.get(k.reward).reshape(q_next.shape)
+            not_terminal = (~td.get(k.terminated).reshape(q_next.shape).bool()).to(q_next.dtype)
+            target = reward + self.gamma * not_terminal * q_next
+            if self.clip_target:
+                target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)
+        return target
+
+    def actor_terms(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(pi(s), Q(s, pi(s)))`` with the critic's parameters detached; both ``[B, ...]``."""
+        k = self.tensor_keys
+        obs, goal = td.get(k.observation), td.get(k.desired_goal)
+        pi = self.actor(obs, goal)
+        frozen = {name: p.detach() for name, p in self.critic.named_parameters()}
+        q_pi = functional_call(self.critic, frozen, (obs, goal, pi), strict=False)
+        return pi, q_pi
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        target = self.value_target(td)
+        q = self.critic(td.get(k.observation), td.get(k.desired_goal), td.get(k.action))
+        loss_value = (target - q).pow(2).mean()
+        pi, q_pi = self.actor_terms(td)
+        scaled = (pi - self.actor.scale.center) / self.actor.scale.half_range
+        loss_actor = -q_pi.mean() + self.action_l2 * scaled.pow(2).mean()
+        return TensorDict(
+            {
+                "loss_actor": loss_actor,
+                "loss_value": loss_value,
+                "q_value": q.detach().mean(),
+                "q_pi": q_pi.detach().mean(),
+                "target_value": target.mean(),
+            },
+            batch_size=[],
+        )
+
+    @torch.no_grad()
+    def update_targets(self, polyak: float) -> None:
+        """``target <- polyak * target + (1 - polyak) * online`` for actor and critic weights."""
+        if not 0.0 <= polyak <= 1.0:
+            raise ValueError(f"update_targets: polyak must be in [0, 1], got {polyak!r}.")
+        for online, target in ((self.actor.net, self.target_actor.net), (self.critic.net, self.target_critic.net)):
+            for p, tp in zip(online.parameters(), target.parameters()):
+                tp.lerp_(p, 1.0 - polyak)

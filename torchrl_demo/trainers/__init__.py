@@ -1,0 +1,23 @@
+"""The steps of the off-policy goal-conditioned loop, as separate functions with explicit state."""
+
+from torchrl_demo.trainers.steps import (
+    DDPGOptimizers,
+    evaluate,
+    final_step_success,
+    load_checkpoint,
+    save_checkpoint,
+    split_episodes,
+    update,
+    update_normalizers,
+)
+
+__all__ = [
+    "DDPGOptimizers",
+    "evaluate",
+    "final_step_success",
+    "load_checkpoint",
+    "save_checkpoint",
+    "split_episodes",
+    "update",
+    "update_normalizers",
+]

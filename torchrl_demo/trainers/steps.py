@@ -1,0 +1,151 @@
+"""Loop steps for DDPG+HER: collect -> write -> normalise -> update -> evaluate -> checkpoint.
+
+Each function takes the state it touches explicitly, so that collection, learning and
+evaluation can later run in different processes without rewriting the algorithm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_demo.data.her import HERSampler
+from torchrl_demo.modules.networks import GoalActor
+from torchrl_demo.objectives.ddpg import GoalDDPGLoss
+
+__all__ = [
+    "DDPGOptimizers",
+    "evaluate",
+    "final_step_success",
+    "load_checkpoint",
+    "save_checkpoint",
+    "split_episodes",
+    "update",
+    "update_normalizers",
+]
+
+
+@dataclass
+class DDPGOptimizers:
+    actor: torch.optim.Optimizer
+    critic: torch.optim.Optimizer
+
+    @classmethod
+    def adam(cls, loss: GoalDDPGLoss, *, actor_lr: float, critic_lr: float, weight_decay: float = 0.0):
+        """Adam on the online networks' weights only (targets and normalisers are not trained)."""
+        return cls(
+            torch.optim.Adam(loss.actor.net.parameters(), lr=actor_lr, weight_decay=weight_decay),
+            torch.optim.Adam(loss.critic.net.parameters(), lr=critic_lr, weight_decay=weight_decay),
+        )
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+
+
+def split_episodes(batch: TensorDictBase, done_key=("next", "done")) -> TensorDictBase:
+    """Flattens a collector batch ``[n_envs, T]`` into whole consecutive episodes ``[n_envs * T]``.
+
+    Raises if an env's row does not end with a finished episode: HER needs whole episodes, so
+    ``frames_per_batch`` must be a multiple of ``n_envs * episode_length`` with fixed-length
+    episodes (Fetch: 50 steps, never terminated).
+    """
+    done = batch.get(done_key)
+    last = done.reshape(*batch.shape, -1).any(-1)[..., -1]
+    if not bool(last.all()):
+        raise ValueError(
+            f"split_episodes: a row of the collector batch (shape {tuple(batch.shape)}) does not end an "
+            "episode; set frames_per_batch to a multiple of num_envs * episode length."
+        )
+    return batch.reshape(-1)
+
+
+def final_step_success(episodes: TensorDictBase, success_key=("next", "is_success"), done_key=("next", "done")) -> float:
+    """Mean of ``is_success`` at the last step of each episode in flat ``episodes``."""
+    done = episodes.get(done_key).reshape(episodes.shape[0], -1).any(-1)
+    return float(episodes.get(success_key).reshape(-1)[done].float().mean())
+
+
+@torch.no_grad()
+def update_normalizers(actor: GoalActor, sampler: HERSampler, episodes: TensorDictBase, num_samples: int | None = None):
+    """Updates the observation / goal normalisers from a HER-relabelled sample of new episodes.
+
+    As baselines: ``num_samples`` defaults to the number of new transitions; goals are the
+    relabelled ones, so the goal statistics cover achieved goals too.
+    """
+    sample = sampler.sample_episodes(episodes, num_samples or episodes.shape[0])
+    actor.obs_norm.update(sample.get("observation"))
+    actor.goal_norm.update(sample.get(sampler.desired_goal_key))
+
+
+def update(
+    loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer, num_updates: int, *, polyak: float
+) -> dict[str, float]:
+    """``num_updates`` gradient steps on batches from ``buffer``, then one target update.
+
+    Returns the mean of each loss/metric term over the steps.
+    """
+    totals: dict[str, float] = {}
+    for _ in range(num_updates):
+        out = loss(buffer.sample())
+        optim.actor.zero_grad(set_to_none=True)
+        optim.critic.zero_grad(set_to_none=True)
+        (out["loss_actor"] + out["loss_value"]).backward()
+        optim.actor.step()
+        optim.critic.step()
+        for key, value in out.items():
+            totals[key] = totals.get(key, 0.0) + float(value.detach())
+    loss.update_targets(polyak)
+    return {key: value / max(num_updates, 1) for key, value in totals.items()}
+
+
+@torch.no_grad()
+def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[str, float]:
+    """Deterministic episodes on ``env`` (batched: ``env.batch_size`` copies per round).
+
+    Success is ``is_success`` at the final step, as baselines' ``test/success_rate``.
+    """
+    n_par = int(env.batch_size.numel()) if env.batch_size else 1
+    rounds = -(-num_episodes // n_par)
+    success, returns = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(rounds):
+            td = env.rollout(max_steps, policy, break_when_any_done=False)
+            success.append(td.get(("next", "is_success"))[..., -1].reshape(-1).float())
+            returns.append(td.get(("next", "reward")).reshape(*td.shape, -1).sum((-1, -2)).reshape(-1))
+    success_t = torch.cat(success)[:num_episodes]
+    return {"success_rate": float(success_t.mean()), "return": float(torch.cat(returns)[:num_episodes].mean())}
+
+
+def save_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, extra: dict[str, Any]) -> Path:
+    """Saves networks (with normalisers and targets), optimisers and ``extra`` (epoch, config...)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"loss": loss.state_dict(), "optim": optim.state_dict(), "extra": extra}, tmp)
+    tmp.replace(path)  # atomic: a killed run never leaves a half-written checkpoint
+    return path
+
+
+def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers | None = None) -> dict[str, Any]:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"load_checkpoint: no checkpoint at {path}.")
+    state = torch.load(path, weights_only=False, map_location="cpu")
+    for key in ("loss", "optim", "extra"):
+        if key not in state:
+            raise ValueError(f"load_checkpoint: {path} has no {key!r} entry; not a torchrl-demo checkpoint.")
+    loss.load_state_dict(state["loss"])
+    if optim is not None:
+        optim.load_state_dict(state["optim"])
+    return state["extra"]
