@@ -83,7 +83,12 @@ def build(cfg: Config) -> Components:
     )
     explore_policy = TensorDictSequential(policy, exploration)
     loss = GoalDDPGLoss(
-        actor, critic, gamma=cfg.agent.gamma, clip_target=cfg.agent.clip_target, action_l2=cfg.agent.action_l2
+        actor,
+        critic,
+        gamma=cfg.agent.gamma,
+        clip_target=cfg.agent.clip_target,
+        action_l2=cfg.agent.action_l2,
+        polyak=cfg.agent.polyak,
     )
     optim = DDPGOptimizers.adam(
         loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay
@@ -98,6 +103,7 @@ def build(cfg: Config) -> Components:
         explore_policy,
         frames_per_batch=frames,
         total_frames=frames * cfg.train.cycles * cfg.train.epochs,
+        auto_register_policy_transforms=False,
     )
     return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector)
 
@@ -143,7 +149,7 @@ def main(cfg: Config) -> dict:
                 c.buffer.extend(episodes)
                 update_normalizers(c.loss.actor, c.sampler, episodes)
                 # learn: n gradient steps on relabelled batches, then one target update
-                terms.append(update(c.loss, c.optim, c.buffer, cfg.train.updates_per_cycle, polyak=cfg.agent.polyak))
+                terms.append(update(c.loss, c.optim, c.buffer, cfg.train.updates_per_cycle))
                 updates += cfg.train.updates_per_cycle
                 c.collector.update_policy_weights_()
             ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T)
@@ -151,6 +157,7 @@ def main(cfg: Config) -> dict:
             metrics = {
                 "eval/success_rate": ev["success_rate"],
                 "eval/return": ev["return"],
+                "eval/episodes": ev["episodes"],
                 "train/success_rate": sum(train_success) / len(train_success),
                 "train/env_steps": env_steps,
                 "train/updates": updates,

@@ -190,15 +190,22 @@ class HERSampler(Sampler):
             self._to_end = torch.zeros(capacity, dtype=torch.long)
             self._from_start = torch.zeros(capacity, dtype=torch.long)
         pending, self._pending = self._pending, []
+        # Round-robin writes: the last `capacity` written rows are exactly the storage content, so
+        # rows written before them were overwritten. Drop them (a chunk keeps its surviving tail,
+        # which still ends its episode).
+        excess = sum(p.numel() for p in pending) - capacity
+        while excess > 0:
+            head = pending[0]
+            if head.numel() <= excess:
+                excess -= head.numel()
+                pending.pop(0)
+            else:
+                pending[0] = head[excess:]
+                excess = 0
         for idx in pending:
             n = idx.numel()
             if n == 0:
                 continue
-            if n > capacity:
-                raise ValueError(
-                    f"HERSampler: a single write of {n} transitions exceeds the storage capacity "
-                    f"{capacity}; write fewer episodes at once or use a larger storage."
-                )
             if n > 1 and not bool(((idx[1:] - idx[:-1]) % capacity == 1).all()):
                 raise ValueError(
                     "HERSampler: a write went to non-consecutive storage indices "
@@ -217,7 +224,7 @@ class HERSampler(Sampler):
             # An old episode whose first rows were just overwritten keeps its tail: its future
             # goals are intact, and its start moves to the first surviving row.
             after = (idx[-1] + 1) % capacity
-            if n < capacity and int(self._from_start[after]) > 0:
+            if int(self._from_start[after]) > 0 and n < capacity:
                 tail = int(self._to_end[after]) + 1
                 self._from_start[(after + torch.arange(tail)) % capacity] = torch.arange(tail)
             to_end, from_start = episode_bounds(done)

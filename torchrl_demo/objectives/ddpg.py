@@ -38,6 +38,7 @@ class GoalDDPGLoss(LossModule):
         gamma: discount.
         clip_target: clip targets to ``[-1/(1-gamma), 0]`` (valid for rewards in ``[-1, 0]``).
         action_l2: weight of the action penalty.
+        polyak: default coefficient of :meth:`update_targets`.
     """
 
     @dataclass
@@ -69,6 +70,7 @@ class GoalDDPGLoss(LossModule):
         gamma: float = 0.98,
         clip_target: bool = True,
         action_l2: float = 1.0,
+        polyak: float = 0.95,
     ):
         super().__init__()
         if not 0.0 < gamma < 1.0:
@@ -83,6 +85,9 @@ class GoalDDPGLoss(LossModule):
         self.gamma = float(gamma)
         self.clip_target = bool(clip_target)
         self.action_l2 = float(action_l2)
+        if not 0.0 <= polyak <= 1.0:
+            raise ValueError(f"GoalDDPGLoss: polyak must be in [0, 1], got {polyak!r}.")
+        self.polyak = float(polyak)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -133,8 +138,9 @@ class GoalDDPGLoss(LossModule):
         )
 
     @torch.no_grad()
-    def update_targets(self, polyak: float) -> None:
+    def update_targets(self, polyak: float | None = None) -> None:
         """``target <- polyak * target + (1 - polyak) * online`` for actor and critic weights."""
+        polyak = self.polyak if polyak is None else polyak
         if not 0.0 <= polyak <= 1.0:
             raise ValueError(f"update_targets: polyak must be in [0, 1], got {polyak!r}.")
         for online, target in ((self.actor.net, self.target_actor.net), (self.critic.net, self.target_critic.net)):

@@ -41,8 +41,8 @@ class DDPGOptimizers:
     def adam(cls, loss: GoalDDPGLoss, *, actor_lr: float, critic_lr: float, weight_decay: float = 0.0):
         """Adam on the online networks' weights only (targets and normalisers are not trained)."""
         return cls(
-            torch.optim.Adam(loss.actor.net.parameters(), lr=actor_lr, weight_decay=weight_decay),
-            torch.optim.Adam(loss.critic.net.parameters(), lr=critic_lr, weight_decay=weight_decay),
+            torch.optim.Adam(loss.actor.net.parameters(), lr=actor_lr, weight_decay=weight_decay, fused=True),
+            torch.optim.Adam(loss.critic.net.parameters(), lr=critic_lr, weight_decay=weight_decay, fused=True),
         )
 
     def state_dict(self) -> dict:
@@ -89,9 +89,10 @@ def update_normalizers(actor: GoalActor, sampler: HERSampler, episodes: TensorDi
 
 
 def update(
-    loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer, num_updates: int, *, polyak: float
+    loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer, num_updates: int
 ) -> dict[str, float]:
-    """``num_updates`` gradient steps on batches from ``buffer``, then one target update.
+    """``num_updates`` gradient steps on batches from ``buffer``, then one target update
+    (with ``loss.polyak``).
 
     Returns the mean of each loss/metric term over the steps.
     """
@@ -105,7 +106,7 @@ def update(
         optim.critic.step()
         for key, value in out.items():
             totals[key] = totals.get(key, 0.0) + float(value.detach())
-    loss.update_targets(polyak)
+    loss.update_targets()
     return {key: value / max(num_updates, 1) for key, value in totals.items()}
 
 
@@ -124,7 +125,11 @@ def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[st
             success.append(td.get(("next", "is_success"))[..., -1].reshape(-1).float())
             returns.append(td.get(("next", "reward")).reshape(*td.shape, -1).sum((-1, -2)).reshape(-1))
     success_t = torch.cat(success)[:num_episodes]
-    return {"success_rate": float(success_t.mean()), "return": float(torch.cat(returns)[:num_episodes].mean())}
+    return {
+        "success_rate": float(success_t.mean()),
+        "return": float(torch.cat(returns)[:num_episodes].mean()),
+        "episodes": int(success_t.numel()),
+    }
 
 
 def save_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, extra: dict[str, Any]) -> Path:

@@ -1,0 +1,180 @@
+"""Every option of the recipe reaches the object it configures; the recipe learns FetchReach."""
+
+import dataclasses
+import subprocess
+import sys
+
+import mlflow
+import pytest
+import torch
+from torchrl.envs import ParallelEnv
+
+from recipes.config import Config, flatten
+from recipes.presets import presets, reach_ci
+from recipes.train import build, cli, main
+
+pytestmark = pytest.mark.mujoco
+
+
+def custom_config(tmp_path) -> Config:
+    """Every field set to a non-default value (where a non-default value is valid)."""
+    cfg = Config()
+    cfg.env = dataclasses.replace(cfg.env, task="FetchReach-v4", num_envs=3, parallel=False, max_episode_steps=50)
+    cfg.her = dataclasses.replace(cfg.her, strategy="episode", k=3.0)
+    cfg.agent = dataclasses.replace(
+        cfg.agent,
+        hidden=(32, 16),
+        gamma=0.9,
+        polyak=0.8,
+        actor_lr=3e-4,
+        critic_lr=2e-4,
+        weight_decay=1e-5,
+        action_l2=0.5,
+        clip_target=False,
+        norm_eps=0.02,
+        norm_clip=4.0,
+    )
+    cfg.explore = dataclasses.replace(cfg.explore, noise="uniform", noise_scale=0.15, random_eps=0.05)
+    cfg.train = dataclasses.replace(
+        cfg.train,
+        epochs=2,
+        cycles=2,
+        episodes_per_env=2,
+        updates_per_cycle=3,
+        batch_size=64,
+        buffer_size=5000,
+        target_success=None,
+        seed=7,
+        threads=1,
+    )
+    cfg.eval = dataclasses.replace(cfg.eval, n_test_rollouts=3, num_envs=2)
+    cfg.log = dataclasses.replace(
+        cfg.log,
+        tracking_uri=f"sqlite:///{tmp_path}/mlflow.db",
+        experiment="plumbing",
+        run_name="plumbing-run",
+        method="her-test",
+        out_dir=str(tmp_path / "ckpt"),
+        progress=False,
+    )
+    return cfg
+
+
+# Checked in test_build_plumbing (objects) or test_main_plumbing (loop and logging).
+BUILD_CHECKED = {
+    "env.task", "env.num_envs", "env.max_episode_steps", "her.strategy", "her.k", "agent.hidden",
+    "agent.gamma", "agent.polyak", "agent.actor_lr", "agent.critic_lr", "agent.weight_decay",
+    "agent.action_l2", "agent.clip_target", "agent.norm_eps", "agent.norm_clip", "explore.noise",
+    "explore.noise_scale", "explore.random_eps", "train.episodes_per_env", "train.batch_size",
+    "train.buffer_size", "train.seed", "train.threads", "eval.num_envs", "train.epochs", "train.cycles",
+}
+MAIN_CHECKED = {
+    "train.updates_per_cycle", "train.target_success", "eval.n_test_rollouts", "log.tracking_uri",
+    "log.experiment", "log.run_name", "log.method", "log.out_dir", "log.progress", "env.parallel",
+}
+
+
+def test_every_config_field_is_checked():
+    assert set(flatten(Config())) == BUILD_CHECKED | MAIN_CHECKED
+
+
+def test_build_plumbing(tmp_path):
+    cfg = custom_config(tmp_path)
+    threads = torch.get_num_threads()
+    try:
+        c = build(cfg)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+    assert c.env.task == "FetchReach-v4" and c.env.batch_size == torch.Size([3])
+    assert c.eval_env.batch_size == torch.Size([2])
+    assert c.sampler.strategy == "episode" and c.sampler.k == 3.0
+    widths = [m.out_features for m in c.loss.actor.net if isinstance(m, torch.nn.Linear)]
+    assert widths == [32, 16, 4]
+    assert [m.out_features for m in c.loss.critic.net if isinstance(m, torch.nn.Linear)] == [32, 16, 1]
+    assert c.loss.gamma == 0.9 and c.loss.polyak == 0.8 and c.loss.action_l2 == 0.5 and not c.loss.clip_target
+    assert c.loss.actor.obs_norm.eps == 0.02 and c.loss.actor.goal_norm.clip == 4.0
+    assert c.optim.actor.param_groups[0]["lr"] == 3e-4 and c.optim.critic.param_groups[0]["lr"] == 2e-4
+    assert c.optim.actor.param_groups[0]["weight_decay"] == 1e-5
+    assert c.optim.critic.param_groups[0]["weight_decay"] == 1e-5
+    exploration = c.explore_policy.module[1]
+    assert (exploration.noise, exploration.noise_scale, exploration.random_eps) == ("uniform", 0.15, 0.05)
+    assert c.buffer._batch_size == 64 and c.buffer.storage.max_size == 5000
+    assert c.collector.requested_frames_per_batch == 3 * 2 * 50
+    assert c.collector.total_frames == 3 * 2 * 50 * 2 * 2
+    # seed reaches the envs: same seed, same first goals
+    again = build(cfg)
+    torch.set_num_threads(threads)
+    assert torch.equal(c.env.reset()["desired_goal"], again.env.reset()["desired_goal"])
+    for obj in (c, again):
+        obj.collector.shutdown()
+    with pytest.raises(ValueError, match="max-episode-steps 50"):
+        build(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, max_episode_steps=40)))
+
+
+def test_main_plumbing(tmp_path):
+    cfg = custom_config(tmp_path)
+    threads = torch.get_num_threads()
+    try:
+        summary = main(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert summary["epochs"] == 2 and summary["env_steps"] == 2 * 2 * 3 * 2 * 50
+    assert summary["updates"] == 2 * 2 * 3
+    assert summary["history"][-1]["eval/episodes"] == 3
+    mlflow.set_tracking_uri(cfg.log.tracking_uri)
+    run = mlflow.get_run(summary["run_id"])
+    assert run.info.run_name == "plumbing-run"
+    assert mlflow.get_experiment(run.info.experiment_id).name == "plumbing"
+    assert run.data.tags["method"] == "her-test" and run.data.tags["task"] == "FetchReach-v4"
+    assert run.data.params == {k: str(v) for k, v in flatten(cfg).items()}
+    for key in ("eval/success_rate", "train/success_rate", "loss/actor", "loss/value", "train/q_value",
+                "train/env_steps", "train/updates", "time/steps_per_second"):
+        assert key in run.data.metrics, key
+    assert (tmp_path / "ckpt" / summary["run_id"] / "checkpoint.pt").exists()
+    artifacts = [a.path for a in mlflow.MlflowClient().list_artifacts(summary["run_id"], "checkpoints")]
+    assert "checkpoints/checkpoint.pt" in artifacts
+    # target_success stops after the first epoch that reaches it
+    stop = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, target_success=0.0))
+    try:
+        assert main(stop)["epochs"] == 1
+    finally:
+        torch.set_num_threads(threads)
+    # parallel=True builds a ParallelEnv
+    par = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, parallel=True, num_envs=2))
+    c = build(par)
+    torch.set_num_threads(threads)
+    try:
+        assert isinstance(c.env, ParallelEnv) and c.env.batch_size == torch.Size([2])
+    finally:
+        c.collector.shutdown()
+
+
+def test_cli_presets_and_overrides():
+    cfg = cli(["push-paper", "--train.batch-size", "512", "--her.k", "2"])
+    assert cfg.env.task == "FetchPush-v4" and cfg.agent.hidden == (256, 256, 256, 256)
+    assert cfg.train.batch_size == 512 and cfg.her.k == 2.0 and cfg.explore.noise == "uniform"
+    assert set(presets()) >= {"reach-baselines", "push-baselines", "slide-paper", "pick-and-place-paper"}
+
+
+def test_help_documents_every_option():
+    out = subprocess.run(
+        [sys.executable, "-m", "recipes.train", "push-baselines", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    for name in flatten(Config()):
+        flag = "--" + name.replace("_", "-")
+        assert flag in out, flag
+
+
+@pytest.mark.slow
+def test_ddpg_her_learns_fetch_reach(tmp_path):
+    cfg = reach_ci()
+    cfg.log = dataclasses.replace(
+        cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path), progress=False
+    )
+    threads = torch.get_num_threads()
+    try:
+        summary = main(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert summary["best_success"] >= 0.9, summary["history"][-1]

@@ -1,0 +1,86 @@
+"""A tiny goal-conditioned env in pure torch, so fast tests need no MuJoCo."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_demo.envs.rewards import SparseGoalReward
+
+__all__ = ["PointGoalEnv"]
+
+
+class PointGoalEnv(EnvBase):
+    """A point in ``[-1, 1]^dim`` moved by ``step_size * action``; the goal is a random point.
+
+    Same entries and conventions as :class:`~torchrl_demo.envs.FetchEnv`: ``observation``
+    (position, then time / max_steps), ``achieved_goal`` (position), ``desired_goal``,
+    ``is_success``, sparse reward ``SparseGoalReward(threshold)`` and truncation (never
+    termination) after ``max_steps``.
+    """
+
+    def __init__(
+        self,
+        *,
+        num_envs: int = 1,
+        dim: int = 2,
+        max_steps: int = 10,
+        step_size: float = 0.2,
+        threshold: float = 0.1,
+        device: str = "cpu",
+    ):
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.dim, self.max_steps, self.step_size = dim, max_steps, step_size
+        self.reward_fn = SparseGoalReward(threshold)
+        bs = self.batch_size
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*bs, dim + 1)),
+            achieved_goal=Unbounded(shape=(*bs, dim)),
+            desired_goal=Unbounded(shape=(*bs, dim)),
+            is_success=Unbounded(shape=bs),
+            shape=bs,
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*bs, dim))
+        self.reward_spec = Unbounded(shape=(*bs, 1))
+        flag = lambda: Categorical(2, shape=(*bs, 1), dtype=torch.bool)  # noqa: E731
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=bs)
+        self._pos = torch.zeros(*bs, dim)
+        self._goal = torch.zeros(*bs, dim)
+        self._t = torch.zeros(*bs, dtype=torch.long)
+        self._gen = torch.Generator().manual_seed(0)
+
+    def _obs(self) -> dict:
+        obs = torch.cat([self._pos, (self._t.float() / self.max_steps).unsqueeze(-1)], -1)
+        success = self.reward_fn.success(self._pos, self._goal)
+        return {"observation": obs, "achieved_goal": self._pos.clone(), "desired_goal": self._goal.clone(), "is_success": success}
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        n = self.batch_size[0]
+        mask = torch.ones(n, dtype=torch.bool)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(n, -1).any(-1)
+        k = int(mask.sum())
+        self._pos[mask] = torch.rand(k, self.dim, generator=self._gen) * 2 - 1
+        self._goal[mask] = torch.rand(k, self.dim, generator=self._gen) * 2 - 1
+        self._t[mask] = 0
+        false = torch.zeros(n, 1, dtype=torch.bool)
+        return TensorDict({**self._obs(), "done": false, "terminated": false.clone(), "truncated": false.clone()}, self.batch_size)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").clamp(-1, 1)
+        self._pos = (self._pos + self.step_size * action).clamp(-1, 1)
+        self._t = self._t + 1
+        obs = self._obs()
+        reward = self.reward_fn(self._pos, self._goal).unsqueeze(-1)
+        truncated = (self._t >= self.max_steps).unsqueeze(-1)
+        terminated = torch.zeros_like(truncated)
+        return TensorDict(
+            {**obs, "reward": reward, "done": truncated.clone(), "terminated": terminated, "truncated": truncated},
+            self.batch_size,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._gen.manual_seed(seed)
