@@ -61,7 +61,7 @@ def episode_bounds(done: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def her_goal_offsets(
     to_end: torch.Tensor,
-    from_start: torch.Tensor,
+    from_start: torch.Tensor | None,
     *,
     strategy: str,
     relabel_prob: float,
@@ -84,6 +84,8 @@ def her_goal_offsets(
     elif strategy == "final":
         offset = to_end.clone()
     elif strategy == "episode":
+        if from_start is None:
+            raise ValueError("her_goal_offsets: the 'episode' strategy needs from_start.")
         span = from_start + to_end + 1
         offset = (u * span.to(u.dtype)).long().minimum(span - 1) - from_start
     else:
@@ -237,21 +239,31 @@ class HERSampler(Sampler):
         n = len(storage)
         if n == 0:
             raise RuntimeError("HERSampler: cannot sample from an empty storage.")
+        if getattr(self._local, "pending", None) is not None:
+            self._local.pending = None
+            raise RuntimeError(
+                "HERSampler: the previous batch was not relabelled: the replay buffer that sampled "
+                "it did not call Sampler._set_sample_names after reading the storage (TorchRL's "
+                "ReplayBufferEnsemble does not). Sample each HER buffer with its own "
+                "(TensorDict)ReplayBuffer and concatenate the batches."
+            )
         index = torch.randint(n, (batch_size,), generator=self._rng)
-        relabel, goals = self._draw_goals(index, storage.max_size, lambda key, i: _read(storage, key, i))
-        self._local.pending = (relabel, goals)
+        relabel, goal_index = self._goal_rows(index, self._to_end, self._from_start, storage.max_size)
+        self._local.pending = (relabel, _read(storage, self.next_achieved_goal_key, goal_index))
         return index, {}
 
-    def _draw_goals(self, index, capacity, read):
+    def _goal_rows(self, index, to_end, from_start, capacity):
+        """Relabel mask and, for every row, the row whose next achieved goal is its new goal
+        (itself where not relabelled: one gather for the whole batch, no boolean indexing)."""
         relabel, offset = her_goal_offsets(
-            self._to_end[index],
-            self._from_start[index],
+            to_end[index],
+            from_start[index] if self.strategy == "episode" else None,
             strategy=self.strategy,
             relabel_prob=self.relabel_prob,
             generator=self._rng,
         )
-        goal_index = (index[relabel] + offset[relabel]) % capacity
-        return relabel, read(self.next_achieved_goal_key, goal_index)
+        goal_index = torch.where(relabel, (index + offset) % capacity, index)
+        return relabel, goal_index
 
     def _set_sample_names(self, data):
         # Called by ReplayBuffer._sample right after storage.get(index) and before transforms.
@@ -262,9 +274,10 @@ class HERSampler(Sampler):
         return self.relabel(data, *pending)
 
     def relabel(self, data: TensorDictBase, relabel: torch.Tensor, goals: torch.Tensor) -> TensorDictBase:
-        """Writes ``goals`` into the rows of ``data`` where ``relabel`` is True and recomputes rewards."""
-        goal = data.get(self.desired_goal_key).clone()
-        goal[relabel] = goals.to(goal.dtype)
+        """Sets the goal of rows where ``relabel`` is True to ``goals`` (``[B, goal_dim]``, one per
+        row; unused where ``relabel`` is False) and recomputes every row's reward."""
+        original = data.get(self.desired_goal_key)
+        goal = torch.where(relabel.unsqueeze(-1), goals.to(original.dtype), original)
         data.set(self.desired_goal_key, goal)
         if self.next_desired_goal_key in data.keys(include_nested=True):
             data.set(self.next_desired_goal_key, goal)
@@ -292,11 +305,8 @@ class HERSampler(Sampler):
             raise ValueError(f"sample_episodes: the last row does not end an episode ({self.done_key!r} is False).")
         to_end, from_start = episode_bounds(done)
         index = torch.randint(episodes.shape[0], (batch_size,), generator=self._rng)
-        relabel, offset = her_goal_offsets(
-            to_end[index], from_start[index], strategy=self.strategy, relabel_prob=self.relabel_prob,
-            generator=self._rng,
-        )
-        goals = episodes.get(self.next_achieved_goal_key)[index[relabel] + offset[relabel]]
+        relabel, goal_index = self._goal_rows(index, to_end, from_start, episodes.shape[0])
+        goals = episodes.get(self.next_achieved_goal_key)[goal_index]
         return self.relabel(episodes[index], relabel, goals)
 
     # ------------------------------------------------------------------ state
