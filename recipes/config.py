@@ -81,6 +81,8 @@ class TrainConfig:
     """Seed of torch and of the envs."""
     threads: int = 1
     """torch intra-op threads."""
+    state_every: int = 5
+    """Epochs between resumable states (replay buffer + checkpoint) in out_dir/<run_id>/state; 0: never."""
 
 
 @dataclass
@@ -105,6 +107,9 @@ class LogConfig:
     """Local directory for checkpoints (one sub-directory per run)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    resume: str | None = None
+    """Run id to resume from out_dir/<run_id>/state, logging to the same MLflow run; the other
+    options must match the saved run's (train.epochs may grow)."""
 
 
 @dataclass
@@ -116,6 +121,10 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     log: LogConfig = field(default_factory=LogConfig)
+
+
+# Options that may differ between a run and its resumption.
+RESUMABLE_CHANGES = ("train.epochs", "train.target_success", "train.state_every", "log.progress", "log.resume")
 
 
 def flatten(cfg, prefix: str = "") -> dict[str, object]:

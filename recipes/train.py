@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from recipes.config import Config, flatten
+from recipes.config import RESUMABLE_CHANGES, Config, flatten
 from recipes.presets import presets
 from torchrl_demo.data import HERSampler
 from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
@@ -34,7 +34,9 @@ from torchrl_demo.trainers import (
     DDPGOptimizers,
     evaluate,
     final_step_success,
+    load_training_state,
     save_checkpoint,
+    save_training_state,
     split_episodes,
     update,
     update_normalizers,
@@ -108,6 +110,18 @@ def build(cfg: Config) -> Components:
     return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector)
 
 
+def _extra(cfg: Config, epoch: int, env_steps: int, updates: int, best: float) -> dict:
+    return {"epoch": epoch + 1, "env_steps": env_steps, "updates": updates, "best": best, "config": flatten(cfg)}
+
+
+def _check_resumable(saved: dict, given: dict) -> None:
+    diff = {k: (saved.get(k), given.get(k)) for k in saved.keys() | given.keys() if saved.get(k) != given.get(k)}
+    diff = {k: v for k, v in diff.items() if k not in RESUMABLE_CHANGES}
+    if diff:
+        lines = ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in sorted(diff.items()))
+        raise ValueError(f"--log.resume: the options differ from the saved run's ({lines}); pass the same preset and flags.")
+
+
 def _check_episode_length(cfg: Config) -> None:
     import gymnasium as gym
 
@@ -128,15 +142,30 @@ def main(cfg: Config) -> dict:
     run_name = cfg.log.run_name or f"{cfg.log.method}-{cfg.env.task}-s{cfg.train.seed}"
     T = cfg.env.max_episode_steps
     history: list[dict] = []
-    with mlflow.start_run(run_name=run_name) as run:
-        mlflow.set_tags({"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed})
-        mlflow.log_params({k: str(v) for k, v in flatten(cfg).items()})
-        ckpt = Path(cfg.log.out_dir) / run.info.run_id / "checkpoint.pt"
-        env_steps = updates = 0
+    env_steps = updates = start_epoch = 0
+    best = -1.0
+    if cfg.log.resume:
+        extra = load_training_state(Path(cfg.log.out_dir) / cfg.log.resume, loss=c.loss, optim=c.optim, buffer=c.buffer)
+        _check_resumable(extra["config"], flatten(cfg))
+        start_epoch, env_steps, updates, best = extra["epoch"], extra["env_steps"], extra["updates"], extra["best"]
+        if start_epoch >= cfg.train.epochs:
+            raise ValueError(
+                f"--log.resume {cfg.log.resume}: the run already did {start_epoch} epochs; pass --train.epochs "
+                f"larger than {start_epoch} to continue it."
+            )
+        # fresh episodes, not a replay of the first epoch's goals
+        c.env.set_seed(cfg.train.seed + 1000 * start_epoch)
+        c.collector.reset()
+    with mlflow.start_run(run_id=cfg.log.resume, run_name=None if cfg.log.resume else run_name) as run:
+        if not cfg.log.resume:
+            mlflow.set_tags({"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed})
+            mlflow.log_params({k: str(v) for k, v in flatten(cfg).items()})
+        run_dir = Path(cfg.log.out_dir) / run.info.run_id
+        ckpt = run_dir / "checkpoint.pt"
         start = time.perf_counter()
-        bar = tqdm.trange(cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
+        steps_at_start = env_steps
+        bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
         batches = iter(c.collector)
-        best = -1.0
         for epoch in bar:
             t_epoch = time.perf_counter()
             train_success, terms = [], []
@@ -162,7 +191,7 @@ def main(cfg: Config) -> dict:
                 "train/env_steps": env_steps,
                 "train/updates": updates,
                 "train/epoch": epoch + 1,
-                "time/steps_per_second": env_steps / elapsed,
+                "time/steps_per_second": (env_steps - steps_at_start) / elapsed,
                 "time/epoch_seconds": time.perf_counter() - t_epoch,
                 "time/elapsed_seconds": elapsed,
             }
@@ -172,15 +201,20 @@ def main(cfg: Config) -> dict:
                 metrics[name] = mean
             mlflow.log_metrics(metrics, step=env_steps)
             history.append(metrics)
-            extra = {"epoch": epoch + 1, "env_steps": env_steps, "updates": updates, "config": flatten(cfg)}
+            improved = ev["success_rate"] > best
+            best = max(best, ev["success_rate"])
+            extra = _extra(cfg, epoch, env_steps, updates, best)
             save_checkpoint(ckpt, loss=c.loss, optim=c.optim, extra=extra)
-            if ev["success_rate"] > best:
-                best = ev["success_rate"]
+            if improved:
                 save_checkpoint(ckpt.with_name("best.pt"), loss=c.loss, optim=c.optim, extra=extra)
+            stop = cfg.train.target_success is not None and ev["success_rate"] >= cfg.train.target_success
+            last = stop or epoch + 1 == cfg.train.epochs
+            if cfg.train.state_every and ((epoch + 1) % cfg.train.state_every == 0 or last):
+                save_training_state(run_dir, loss=c.loss, optim=c.optim, buffer=c.buffer, extra=extra)
             bar.set_postfix(
                 success=f"{ev['success_rate']:.2f}", steps=env_steps, sps=f"{metrics['time/steps_per_second']:.0f}"
             )
-            if cfg.train.target_success is not None and ev["success_rate"] >= cfg.train.target_success:
+            if stop:
                 break
         mlflow.log_artifact(str(ckpt), artifact_path="checkpoints")
         mlflow.log_artifact(str(ckpt.with_name("best.pt")), artifact_path="checkpoints")

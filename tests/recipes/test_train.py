@@ -71,6 +71,7 @@ BUILD_CHECKED = {
 MAIN_CHECKED = {
     "train.updates_per_cycle", "train.target_success", "eval.n_test_rollouts", "log.tracking_uri",
     "log.experiment", "log.run_name", "log.method", "log.out_dir", "log.progress", "env.parallel",
+    "train.state_every", "log.resume",
 }
 
 
@@ -178,3 +179,49 @@ def test_ddpg_her_learns_fetch_reach(tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert summary["best_success"] >= 0.9, summary["history"][-1]
+
+
+def test_resume_continues_the_same_run(tmp_path):
+    cfg = custom_config(tmp_path)
+    cfg.train = dataclasses.replace(cfg.train, epochs=2, state_every=1)
+    threads = torch.get_num_threads()
+    try:
+        first = main(cfg)
+        buffered = first["env_steps"]
+        resumed_cfg = dataclasses.replace(
+            cfg, train=dataclasses.replace(cfg.train, epochs=3), log=dataclasses.replace(cfg.log, resume=first["run_id"])
+        )
+        second = main(resumed_cfg)
+        assert second["run_id"] == first["run_id"]
+        assert second["epochs"] == 1 and second["history"][0]["train/epoch"] == 3
+        assert second["env_steps"] == buffered * 3 // 2 and second["updates"] == first["updates"] * 3 // 2
+        mlflow.set_tracking_uri(cfg.log.tracking_uri)
+        history = mlflow.MlflowClient().get_metric_history(first["run_id"], "eval/success_rate")
+        assert [m.step for m in history] == [buffered // 2, buffered, buffered * 3 // 2]
+        # a resumed run refuses other options, and a finished one asks for more epochs
+        with pytest.raises(ValueError, match="agent.gamma: saved 0.9, given 0.5"):
+            main(dataclasses.replace(resumed_cfg, agent=dataclasses.replace(cfg.agent, gamma=0.5)))
+        with pytest.raises(ValueError, match="larger than 3"):
+            main(resumed_cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_resume_restores_buffer_and_networks(tmp_path):
+    from torchrl_demo.trainers import load_training_state
+
+    cfg = custom_config(tmp_path)
+    cfg.train = dataclasses.replace(cfg.train, epochs=1, state_every=1)
+    threads = torch.get_num_threads()
+    try:
+        summary = main(cfg)
+        c = build(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    extra = load_training_state(tmp_path / "ckpt" / summary["run_id"], loss=c.loss, optim=c.optim, buffer=c.buffer)
+    assert extra["epoch"] == 1 and len(c.buffer) == summary["env_steps"]
+    assert int(c.loss.actor.obs_norm.count) == summary["env_steps"]
+    assert c.buffer.sample()["her_relabelled"].any()
+    c.collector.shutdown()
+    with pytest.raises(FileNotFoundError, match="no resumable state"):
+        load_training_state(tmp_path / "nowhere", loss=c.loss, optim=c.optim, buffer=c.buffer)

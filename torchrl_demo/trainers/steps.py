@@ -25,7 +25,9 @@ __all__ = [
     "evaluate",
     "final_step_success",
     "load_checkpoint",
+    "load_training_state",
     "save_checkpoint",
+    "save_training_state",
     "split_episodes",
     "update",
     "update_normalizers",
@@ -154,3 +156,49 @@ def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimize
     if optim is not None:
         optim.load_state_dict(state["optim"])
     return state["extra"]
+
+
+def save_training_state(
+    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer, extra: dict[str, Any]
+) -> Path:
+    """Everything needed to resume: checkpoint (networks, optimisers, ``extra``, torch RNG) and the
+    replay buffer (storage, HER layout, writer cursor), in ``directory/state``.
+
+    Written to ``state.tmp`` first and swapped in by renames, so a run killed at any point leaves
+    either the previous or the new state complete (:func:`load_training_state` falls back to
+    ``state.old`` if it was killed between the two renames).
+    """
+    import shutil
+
+    directory = Path(directory)
+    tmp, cur, old = directory / "state.tmp", directory / "state", directory / "state.old"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    buffer.dumps(tmp / "buffer")
+    save_checkpoint(tmp / "checkpoint.pt", loss=loss, optim=optim, extra={**extra, "torch_rng": torch.get_rng_state()})
+    shutil.rmtree(old, ignore_errors=True)
+    if cur.exists():
+        cur.rename(old)
+    tmp.rename(cur)
+    shutil.rmtree(old, ignore_errors=True)
+    return cur
+
+
+def load_training_state(
+    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer
+) -> dict[str, Any]:
+    """Restores what :func:`save_training_state` wrote; returns its ``extra``."""
+    directory = Path(directory)
+    for name in ("state", "state.old"):
+        state = directory / name
+        if (state / "checkpoint.pt").exists() and (state / "buffer").exists():
+            break
+    else:
+        raise FileNotFoundError(
+            f"load_training_state: no resumable state in {directory} (expected {directory / 'state'} with "
+            "checkpoint.pt and buffer/, written by save_training_state)."
+        )
+    extra = load_checkpoint(state / "checkpoint.pt", loss=loss, optim=optim)
+    buffer.loads(state / "buffer")
+    torch.set_rng_state(extra.pop("torch_rng"))
+    return extra
