@@ -280,3 +280,17 @@ def test_bad_arguments():
         HERSampler(SparseGoalReward(), k=-1)
     with pytest.raises(TypeError, match="callable"):
         HERSampler(0.05)
+
+
+def test_replay_buffer_ensemble_does_not_silently_skip_relabelling():
+    # torchrl's ReplayBufferEnsemble bypasses relabelling hooks: ours refuses to go on silently
+    from torchrl.data import ReplayBufferEnsemble
+
+    rb1, _ = make_rb(batch_size=64)
+    rb2, _ = make_rb(batch_size=64)
+    rb1.extend(episodes([10] * 3))
+    rb2.extend(episodes([10] * 3, first_id=3))
+    ensemble = ReplayBufferEnsemble(rb1, rb2, batch_size=128, sample_from_all=True)
+    with pytest.raises(RuntimeError, match="previous batch was not relabelled"):
+        for _ in range(3):
+            ensemble.sample()

@@ -131,8 +131,6 @@ class HERSampler(Sampler):
         relabelled_key: where the relabel mask is written (``None`` to skip it).
     """
 
-    requires_shared_state = False
-
     def __init__(
         self,
         reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],

@@ -1,0 +1,52 @@
+"""Learning curve of MLflow runs as a PNG: eval/success_rate against env steps.
+
+    python -m recipes.plot RUN_ID [RUN_ID ...] --out docs/curve.png [--tracking-uri sqlite:///mlflow.db]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import mlflow  # noqa: E402
+
+
+def curve(client: mlflow.MlflowClient, run_id: str, key: str) -> tuple[list[int], list[float]]:
+    history = sorted(client.get_metric_history(run_id, key), key=lambda m: m.step)
+    if not history:
+        raise ValueError(f"run {run_id} has no metric {key!r}")
+    return [m.step for m in history], [m.value for m in history]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_ids", nargs="+")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
+    parser.add_argument("--title", default=None)
+    args = parser.parse_args(argv)
+    client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for run_id in args.run_ids:
+        run = client.get_run(run_id)
+        label = run.info.run_name or run_id
+        for key, style in (("eval/success_rate", "-"), ("train/success_rate", ":")):
+            steps, values = curve(client, run_id, key)
+            ax.plot(steps, values, style, label=f"{label} {key}")
+    ax.axhline(0.9, color="grey", lw=0.5)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(args.title or ", ".join(args.run_ids))
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=120)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
