@@ -223,7 +223,7 @@ def test_layout_cost_is_per_written_row(monkeypatch):
 
     def counting(storage, key, index):
         if key == ("next", "done"):
-            reads.append(int(index.numel()))
+            reads.append(int(index.numel()) if isinstance(index, torch.Tensor) else index.stop - index.start)
         return real(storage, key, index)
 
     monkeypatch.setattr(her_module, "_read", counting)

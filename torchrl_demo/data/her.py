@@ -212,7 +212,10 @@ class HERSampler(Sampler):
                     f"({idx[:8].tolist()}...). It needs the default round-robin writer, which keeps "
                     "each episode in consecutive slots."
                 )
-            done = _read(storage, self.done_key, idx).reshape(n, -1).any(-1)
+            first = int(idx[0])
+            contiguous = first + n <= capacity and int(idx[-1]) == first + n - 1
+            rows = slice(first, first + n) if contiguous else idx  # a slice reads and writes faster
+            done = _read(storage, self.done_key, rows).reshape(n, -1).any(-1)
             if not bool(done[-1]):
                 raise ValueError(
                     f"HERSampler: the write of {n} transitions at storage indices "
@@ -228,8 +231,8 @@ class HERSampler(Sampler):
                 tail = int(self._to_end[after]) + 1
                 self._from_start[(after + torch.arange(tail)) % capacity] = torch.arange(tail)
             to_end, from_start = episode_bounds(done)
-            self._to_end[idx] = to_end
-            self._from_start[idx] = from_start
+            self._to_end[rows] = to_end
+            self._from_start[rows] = from_start
 
     # ------------------------------------------------------------------ sampling
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
@@ -277,7 +280,7 @@ class HERSampler(Sampler):
         original = data.get(self.desired_goal_key)
         goal = torch.where(relabel.unsqueeze(-1), goals.to(original.dtype), original)
         data.set(self.desired_goal_key, goal)
-        if self.next_desired_goal_key in data.keys(include_nested=True):
+        if data.get(self.next_desired_goal_key, None) is not None:
             data.set(self.next_desired_goal_key, goal)
         reward = self.reward_fn(data.get(self.next_achieved_goal_key), goal)
         old = data.get(self.reward_key, None)
@@ -371,7 +374,7 @@ def _next(key: NestedKey) -> tuple:
     return ("next",) + ((key,) if isinstance(key, str) else tuple(key))
 
 
-def _read(storage: Storage, key: NestedKey, index: torch.Tensor) -> torch.Tensor:
+def _read(storage: Storage, key: NestedKey, index: torch.Tensor | slice) -> torch.Tensor:
     """Reads one entry at ``index`` without materialising the other entries of the rows."""
     inner = getattr(storage, "_storage", None)
     if isinstance(inner, TensorDictBase):
