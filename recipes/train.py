@@ -20,9 +20,10 @@ import mlflow
 import torch
 import tqdm
 import tyro
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
 
 from recipes.config import RESUMABLE_CHANGES, Config, flatten
 from recipes.presets import presets
@@ -47,10 +48,10 @@ DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
 @dataclass
 class Components:
-    env: object
-    eval_env: object
-    policy: object
-    explore_policy: object
+    env: EnvBase
+    eval_env: EnvBase
+    policy: TensorDictModule
+    explore_policy: TensorDictSequential
     loss: GoalDDPGLoss
     optim: DDPGOptimizers
     sampler: HERSampler
@@ -60,10 +61,10 @@ class Components:
 
 def build(cfg: Config) -> Components:
     """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
+    _check_episode_length(cfg)
     torch.manual_seed(cfg.train.seed)
     torch.set_num_threads(cfg.train.threads)
     env = make_fetch_env(cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel, seed=cfg.train.seed)
-    _check_episode_length(cfg)
     eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=cfg.train.seed + 100_000)
     action_spec = env.action_spec_unbatched
     obs_spec = env.observation_spec_unbatched
