@@ -1,0 +1,58 @@
+"""Exact MuJoCo simulator state of a gymnasium-robotics Fetch env: record and restore.
+
+The state is MuJoCo's *integration state* (``mjSTATE_INTEGRATION``: time, qpos, qvel, act,
+warm-start accelerations, controls, applied forces, equality flags, mocap pose, user data),
+read with ``mj_getState`` and written with ``mj_setState``; with it, stepping from a restored
+state reproduces the recorded trajectory bit for bit. The goal is not part of the simulator and
+is stored next to it.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+__all__ = ["STATE_SPEC", "sim_state_size", "get_sim_state", "set_sim_state"]
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _unwrapped(env):
+    env = getattr(env, "unwrapped", env)
+    if not (hasattr(env, "model") and hasattr(env, "data") and hasattr(env, "goal")):
+        raise TypeError(f"Expected a gymnasium-robotics MuJoCo Fetch env, got {type(env).__name__}.")
+    return env
+
+
+def sim_state_size(env) -> int:
+    """Length of the state vector of ``env``'s MuJoCo model."""
+    return int(mujoco.mj_stateSize(_unwrapped(env).model, STATE_SPEC))
+
+
+def get_sim_state(env) -> np.ndarray:
+    """The full integration state of ``env`` (float64 vector of :func:`sim_state_size`)."""
+    u = _unwrapped(env)
+    state = np.empty(sim_state_size(u), dtype=np.float64)
+    mujoco.mj_getState(u.model, u.data, state, STATE_SPEC)
+    return state
+
+
+def set_sim_state(env, state: np.ndarray, goal: np.ndarray) -> dict:
+    """Restores a state recorded by :func:`get_sim_state` and its goal; returns the observation.
+
+    Runs ``mj_forward`` so that derived quantities (site positions read by the observation) match
+    the restored state. The env's time limit counter is not touched: callers that start an
+    episode from this state reset it themselves.
+    """
+    u = _unwrapped(env)
+    state = np.asarray(state, dtype=np.float64)
+    expected = sim_state_size(u)
+    if state.shape != (expected,):
+        raise ValueError(f"set_sim_state: state must have shape ({expected},) for this model, got {state.shape}.")
+    goal = np.asarray(goal, dtype=np.float64)
+    if goal.shape != u.goal.shape:
+        raise ValueError(f"set_sim_state: goal must have shape {u.goal.shape}, got {goal.shape}.")
+    mujoco.mj_setState(u.model, u.data, state, STATE_SPEC)
+    u.goal = goal.copy()
+    mujoco.mj_forward(u.model, u.data)
+    return u._get_obs()
