@@ -225,3 +225,25 @@ def test_resume_restores_buffer_and_networks(tmp_path):
     c.collector.shutdown()
     with pytest.raises(FileNotFoundError, match="no resumable state"):
         load_training_state(tmp_path / "nowhere", loss=c.loss, optim=c.optim, buffer=c.buffer)
+
+
+def test_evaluate_success_rate_is_exact():
+    # 9 of 10 successes must reach a 0.9 target (a float32 mean gives 0.89999998)
+    from tensordict import TensorDict
+
+    from torchrl_demo.trainers import evaluate, final_step_success
+
+    class Fixed:
+        batch_size = torch.Size([10])
+
+        def rollout(self, steps, policy, break_when_any_done):
+            success = torch.zeros(10, steps)
+            success[:9, -1] = 1
+            return TensorDict({"next": {"is_success": success, "reward": torch.zeros(10, steps, 1)}}, [10, steps])
+
+    assert evaluate(Fixed(), None, 10, 5)["success_rate"] >= 0.9
+    flat = Fixed().rollout(5, None, False).reshape(-1)
+    done = torch.zeros(50, 1, dtype=torch.bool)
+    done[4::5] = True
+    flat.set(("next", "done"), done)
+    assert final_step_success(flat) == 0.9

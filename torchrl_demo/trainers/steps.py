@@ -75,7 +75,7 @@ def split_episodes(batch: TensorDictBase, done_key=("next", "done")) -> TensorDi
 def final_step_success(episodes: TensorDictBase, success_key=("next", "is_success"), done_key=("next", "done")) -> float:
     """Mean of ``is_success`` at the last step of each episode in flat ``episodes``."""
     done = episodes.get(done_key).reshape(episodes.shape[0], -1).any(-1)
-    return float(episodes.get(success_key).reshape(-1)[done].float().mean())
+    return float(episodes.get(success_key).reshape(-1)[done].double().mean())
 
 
 @torch.no_grad()
@@ -124,8 +124,9 @@ def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[st
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(rounds):
             td = env.rollout(max_steps, policy, break_when_any_done=False)
-            success.append(td.get(("next", "is_success"))[..., -1].reshape(-1).float())
-            returns.append(td.get(("next", "reward")).reshape(*td.shape, -1).sum((-1, -2)).reshape(-1))
+            # float64: 9 successes of 10 must compare equal to 0.9 (float32 gives 0.89999998)
+            success.append(td.get(("next", "is_success"))[..., -1].reshape(-1).double())
+            returns.append(td.get(("next", "reward")).reshape(*td.shape, -1).sum((-1, -2)).reshape(-1).double())
     success_t = torch.cat(success)[:num_episodes]
     return {
         "success_rate": float(success_t.mean()),

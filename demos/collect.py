@@ -1,0 +1,161 @@
+"""Collect a demo set with a scripted demonstrator.
+
+    python -m demos.collect --task FetchPickAndPlace-v4 --episodes 100 --out demos/data/pick_and_place_100
+    python -m demos.collect --task FetchPush-v4 --episodes 100 --out demos/data/push_100 --render 3
+    python -m demos.collect --task FetchSlide-v4 --episodes 100 --out demos/data/slide_100 --only-success
+
+Deterministic for a given --seed and quality: episode i is reset with seed + i. Prints the
+success rate; --render N writes GIFs of the first N demos next to the set (needs MUJOCO_GL=egl
+or osmesa on a machine without a display).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import tqdm
+from tensordict import TensorDict
+
+from demos.scripted import Quality, make_demonstrator
+from torchrl_demo.data.demos import save_demo_set
+from torchrl_demo.envs import FETCH_TASKS
+from torchrl_demo.envs.sim_state import get_sim_state
+
+
+def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[TensorDict, list]:
+    """One episode as ``[T]`` rows with the simulator state at each step's start."""
+    obs, info = env.reset(seed=seed)
+    demonstrator.reset()
+    rows, frames = [], []
+    T = env.spec.max_episode_steps
+    for _ in range(T):
+        state, goal = get_sim_state(env), env.unwrapped.goal.copy()
+        if render:
+            frames.append(env.render())
+        action = demonstrator.act(obs["observation"], obs["desired_goal"])
+        nxt, reward, terminated, truncated, info = env.step(action)
+        rows.append((obs, action, state, goal, nxt, reward, terminated, truncated, info["is_success"]))
+        obs = nxt
+        if terminated or truncated:
+            break
+    if render:
+        frames.append(env.render())
+
+    def stack(i, key=None, dtype=torch.float32):
+        return torch.as_tensor(np.stack([r[i][key] if key else r[i] for r in rows]), dtype=dtype)
+
+    n = len(rows)
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[-1] = True
+    td = TensorDict(
+        {
+            "observation": stack(0, "observation"),
+            "achieved_goal": stack(0, "achieved_goal"),
+            "desired_goal": stack(0, "desired_goal"),
+            "action": stack(1),
+            "sim_state": stack(2, dtype=torch.float64),
+            "sim_goal": stack(3, dtype=torch.float64),
+            "next": {
+                "observation": stack(4, "observation"),
+                "achieved_goal": stack(4, "achieved_goal"),
+                "desired_goal": stack(4, "desired_goal"),
+                "reward": stack(5).reshape(n, 1),
+                "terminated": stack(6, dtype=torch.bool).reshape(n, 1),
+                "truncated": stack(7, dtype=torch.bool).reshape(n, 1),
+                "done": done,
+                "is_success": stack(8),
+            },
+        },
+        batch_size=[n],
+    )
+    return td, frames
+
+
+def collect(
+    task: str, episodes: int, *, quality: Quality, seed: int, only_success: bool = False, render: int = 0,
+    progress: bool = True, max_attempts: int | None = None,
+) -> tuple[TensorDict, dict, list]:
+    """Returns ``(episodes [n, T], stats, videos)``; with ``only_success``, failed demos are
+    discarded until ``episodes`` successful ones are found (at most ``max_attempts`` tries)."""
+    import gymnasium as gym
+
+    from torchrl_demo.envs.fetch import _register
+
+    _register()
+    env = gym.make(task, render_mode="rgb_array" if render else None)
+    demonstrator = make_demonstrator(task, quality, seed)
+    kept, videos, attempts, successes = [], [], 0, 0
+    max_attempts = max_attempts or (episodes * 20 if only_success else episodes)
+    bar = tqdm.tqdm(total=episodes, desc=f"demos {task}", disable=not progress)
+    while len(kept) < episodes and attempts < max_attempts:
+        td, frames = record_episode(env, demonstrator, seed + attempts, render=len(videos) < render)
+        attempts += 1
+        success = bool(td["next", "is_success"][-1] > 0)
+        successes += success
+        if frames:
+            videos.append(frames)
+        if success or not only_success:
+            kept.append(td)
+            bar.update(1)
+        bar.set_postfix(success=f"{successes / attempts:.2f}")
+    bar.close()
+    env.close()
+    if len(kept) < episodes:
+        raise RuntimeError(
+            f"collect: only {len(kept)} successful demos of {task} in {attempts} attempts; lower --episodes "
+            "or raise the quality."
+        )
+    stats = {"attempts": attempts, "attempt_success_rate": successes / attempts}
+    return torch.stack(kept), stats, videos
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True, choices=FETCH_TASKS)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--out", required=True, help="directory of the demo set")
+    parser.add_argument("--seed", type=int, default=0)
+    defaults = Quality()
+    parser.add_argument("--action-noise", type=float, default=defaults.action_noise, help="std of Gaussian action noise")
+    parser.add_argument("--hesitation", type=float, default=defaults.hesitation, help="probability of pausing per step")
+    parser.add_argument("--drop", type=float, default=defaults.drop, help="probability per step of opening the fingers while carrying")
+    parser.add_argument("--gain", type=float, default=defaults.gain, help="position gain of the controller")
+    parser.add_argument("--only-success", action="store_true", help="keep only successful demos")
+    parser.add_argument("--render", type=int, default=0, help="write GIFs of the first N demos")
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    quality = Quality(action_noise=args.action_noise, hesitation=args.hesitation, drop=args.drop, gain=args.gain)
+    start = time.perf_counter()
+    episodes, stats, videos = collect(
+        args.task, args.episodes, quality=quality, seed=args.seed, only_success=args.only_success,
+        render=args.render, progress=not args.no_progress,
+    )
+    seconds = time.perf_counter() - start
+    generator = {"name": f"demos.scripted.{type(make_demonstrator(args.task)).__name__}", "quality": quality.to_dict(),
+                 "only_success": args.only_success}
+    meta = save_demo_set(
+        args.out, episodes, task=args.task, generator=generator, seed=args.seed,
+        extra={"collection_seconds": round(seconds, 2), **stats}, overwrite=args.overwrite,
+    )
+    out = Path(args.out)
+    for i, frames in enumerate(videos):
+        import imageio.v2 as imageio
+
+        imageio.mimsave(out / f"demo_{i:03d}.gif", frames, duration=1 / 25)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    print(
+        f"{args.task}: {meta['num_episodes']} demos, success rate {meta['success_rate']:.2f} "
+        f"({stats['attempts']} attempts), {seconds:.1f} s, {size / 1e6:.1f} MB in {out}"
+        + (f", {len(videos)} GIFs (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')})" if videos else "")
+    )
+    return meta
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,258 @@
+"""Demonstration sets on disk, the fixed demonstration replay buffer, and batch mixing.
+
+A demo set is a directory (format documented in ``demos/README.md``)::
+
+    metadata.json   task, versions, counts, success rate, generator and its settings, seed, keys
+    episodes/       a TensorDict memory map of batch size [num_episodes, episode_length]
+
+stored without pickle. :func:`load_demo_set` validates everything before returning it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_demo.data.her import HERSampler
+
+__all__ = [
+    "FORMAT",
+    "DemoSetError",
+    "REQUIRED_KEYS",
+    "save_demo_set",
+    "load_demo_set",
+    "make_demo_buffer",
+    "sample_mixed",
+    "IS_DEMO_KEY",
+]
+
+FORMAT = "torchrl-demo/demos-v1"
+IS_DEMO_KEY = "is_demo"
+# key -> dtype; shapes are per step, checked against metadata["keys"] (and an env, if given).
+REQUIRED_KEYS: dict[tuple, torch.dtype] = {
+    ("observation",): torch.float32,
+    ("achieved_goal",): torch.float32,
+    ("desired_goal",): torch.float32,
+    ("action",): torch.float32,
+    ("sim_state",): torch.float64,
+    ("sim_goal",): torch.float64,
+    ("next", "observation"): torch.float32,
+    ("next", "achieved_goal"): torch.float32,
+    ("next", "desired_goal"): torch.float32,
+    ("next", "reward"): torch.float32,
+    ("next", "done"): torch.bool,
+    ("next", "terminated"): torch.bool,
+    ("next", "truncated"): torch.bool,
+    ("next", "is_success"): torch.float32,
+}
+
+
+class DemoSetError(ValueError):
+    """A demo set on disk is missing, malformed, or does not fit the env it is used with."""
+
+
+def _name(key: tuple) -> str:
+    return ".".join(key)
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("gymnasium-robotics", "mujoco", "gymnasium", "torchrl"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def save_demo_set(
+    path: str | Path,
+    episodes: TensorDictBase,
+    *,
+    task: str,
+    generator: dict[str, Any],
+    seed: int | None,
+    extra: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Writes ``episodes`` (``[num_episodes, T]`` with :data:`REQUIRED_KEYS`) as a demo set.
+
+    Returns the metadata written to ``metadata.json``. Refuses to replace an existing set unless
+    ``overwrite``.
+    """
+    path = Path(path)
+    if episodes.ndim != 2:
+        raise DemoSetError(f"save_demo_set: episodes must be [num_episodes, T], got batch size {tuple(episodes.batch_size)}.")
+    if path.exists() and any(path.iterdir()) and not overwrite:
+        raise FileExistsError(f"save_demo_set: {path} exists and is not empty; pass overwrite=True to replace it.")
+    keys = _check_entries(episodes, path, expected_shapes=None)
+    n_ep, T = episodes.shape
+    success = episodes.get(("next", "is_success"))[:, -1]
+    metadata = {
+        "format": FORMAT,
+        "task": task,
+        "num_episodes": int(n_ep),
+        "episode_length": int(T),
+        "num_transitions": int(n_ep * T),
+        "success_rate": float(success.float().mean()),
+        "generator": generator,
+        "seed": seed,
+        "versions": _versions(),
+        "keys": keys,
+        **(extra or {}),
+    }
+    path.mkdir(parents=True, exist_ok=True)
+    episodes.select(*REQUIRED_KEYS.keys()).memmap(path / "episodes", num_threads=0)
+    (path / "metadata.json").write_text(json.dumps(metadata, indent=2))
+    return metadata
+
+
+def _check_entries(episodes: TensorDictBase, path: Path, expected_shapes: dict | None) -> dict[str, Any]:
+    """Checks keys, dtypes, shapes and finiteness; returns ``{key: {"shape", "dtype"}}``."""
+    present = set(episodes.keys(include_nested=True, leaves_only=True))
+    present = {(k,) if isinstance(k, str) else tuple(k) for k in present}
+    missing = [_name(k) for k in REQUIRED_KEYS if k not in present]
+    if missing:
+        raise DemoSetError(f"{path}: missing entries {missing}; a demo set needs {[_name(k) for k in REQUIRED_KEYS]}.")
+    keys = {}
+    for key, dtype in REQUIRED_KEYS.items():
+        value = episodes.get(key)
+        if value.dtype != dtype:
+            raise DemoSetError(f"{path}: entry '{_name(key)}' has dtype {value.dtype}, expected {dtype}.")
+        shape = list(value.shape[episodes.ndim:])
+        if expected_shapes is not None and shape != expected_shapes.get(_name(key), {}).get("shape"):
+            raise DemoSetError(
+                f"{path}: entry '{_name(key)}' has per-step shape {shape}, expected "
+                f"{expected_shapes.get(_name(key), {}).get('shape')}."
+            )
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            bad = (~torch.isfinite(value)).nonzero()[0].tolist()
+            raise DemoSetError(f"{path}: entry '{_name(key)}' has NaN or inf values (first at index {bad}).")
+        keys[_name(key)] = {"shape": shape, "dtype": str(dtype).replace("torch.", "")}
+    return keys
+
+
+def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tuple[TensorDict, dict[str, Any]]:
+    """Loads and validates a demo set; returns ``(episodes [num_episodes, T], metadata)``.
+
+    Raises :class:`DemoSetError` naming the file, the entry and what was expected for: a missing
+    or unreadable ``metadata.json``, another format, another task than ``task``, missing or
+    truncated data files, counts that disagree with the metadata, missing entries, wrong dtypes or
+    shapes (against the metadata and, if ``env`` is given, the env's specs), NaN/inf values.
+    Library versions that differ from the recording's give a warning.
+    """
+    path = Path(path)
+    meta_file = path / "metadata.json"
+    if not meta_file.exists():
+        raise DemoSetError(f"{meta_file}: not found; is {path} a demo set (demos/README.md)?")
+    try:
+        metadata = json.loads(meta_file.read_text())
+    except json.JSONDecodeError as err:
+        raise DemoSetError(f"{meta_file}: not valid JSON ({err}).") from None
+    for field in ("format", "task", "num_episodes", "episode_length", "keys", "versions"):
+        if field not in metadata:
+            raise DemoSetError(f"{meta_file}: missing field '{field}'.")
+    if metadata["format"] != FORMAT:
+        raise DemoSetError(f"{meta_file}: format {metadata['format']!r}, expected {FORMAT!r}.")
+    if task is not None and metadata["task"] != task:
+        raise DemoSetError(f"{meta_file}: demos of task {metadata['task']!r}, but they are used with {task!r}.")
+    for pkg, recorded in metadata["versions"].items():
+        installed = _versions().get(pkg)
+        if installed is not None and installed != recorded:
+            warnings.warn(
+                f"{meta_file}: recorded with {pkg} {recorded}, running {installed}; simulator states may "
+                "not replay exactly.",
+                stacklevel=2,
+            )
+    data_dir = path / "episodes"
+    if not data_dir.exists():
+        raise DemoSetError(f"{data_dir}: not found (the demo data directory).")
+    # tensordict's loader silently zero-extends a truncated file: check sizes before loading
+    steps = int(metadata["num_episodes"]) * int(metadata["episode_length"])
+    for key, dtype in REQUIRED_KEYS.items():
+        file = data_dir.joinpath(*key[:-1], key[-1] + ".memmap")
+        entry = metadata["keys"].get(_name(key))
+        if entry is None:
+            raise DemoSetError(f"{meta_file}: 'keys' lacks entry '{_name(key)}'.")
+        if not file.exists():
+            raise DemoSetError(f"{file}: not found (entry '{_name(key)}').")
+        need = steps * math.prod(entry["shape"]) * torch.empty((), dtype=dtype).element_size()
+        have = file.stat().st_size
+        if have != need:
+            raise DemoSetError(
+                f"{file}: {have} bytes, entry '{_name(key)}' needs {need} ({metadata['num_episodes']} episodes x "
+                f"{metadata['episode_length']} steps x {entry['shape']} {entry['dtype']}); the file is truncated or "
+                "does not match metadata.json."
+            )
+    try:
+        episodes = TensorDict.load_memmap(data_dir)
+    except Exception as err:  # truncated or corrupted memory maps surface as various errors
+        raise DemoSetError(f"{data_dir}: cannot be read ({type(err).__name__}: {err}); the files may be truncated.") from None
+    expected = (metadata["num_episodes"], metadata["episode_length"])
+    if tuple(episodes.batch_size) != expected:
+        raise DemoSetError(
+            f"{data_dir}: holds {tuple(episodes.batch_size)} [episodes, steps], metadata says {expected}."
+        )
+    _check_entries(episodes, data_dir, expected_shapes=metadata["keys"])
+    if env is not None:
+        spec = env.observation_spec_unbatched if hasattr(env, "observation_spec_unbatched") else env.observation_spec
+        act = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
+        for key in ("observation", "achieved_goal", "desired_goal"):
+            if list(spec[key].shape) != metadata["keys"][key]["shape"]:
+                raise DemoSetError(
+                    f"{data_dir}: entry '{key}' has per-step shape {metadata['keys'][key]['shape']}, the env "
+                    f"gives {list(spec[key].shape)}."
+                )
+        if list(act.shape) != metadata["keys"]["action"]["shape"]:
+            raise DemoSetError(
+                f"{data_dir}: entry 'action' has per-step shape {metadata['keys']['action']['shape']}, the env "
+                f"takes {list(act.shape)}."
+            )
+    return episodes.clone(), metadata  # in memory: the files are never written through
+
+
+def make_demo_buffer(
+    episodes: TensorDictBase,
+    reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    *,
+    batch_size: int,
+    strategy: str = "future",
+    k: float = 4,
+) -> TensorDictReplayBuffer:
+    """A buffer holding exactly the demo transitions, relabelled by a :class:`HERSampler`.
+
+    ``episodes`` is ``[num_episodes, T]`` (as loaded) or flat whole episodes. Rows get
+    ``is_demo = True``. The storage has exactly the demos' size and the buffer is filled once;
+    agent data goes to its own buffer, so demos are never overwritten.
+    """
+    flat = episodes.reshape(-1) if episodes.ndim == 2 else episodes
+    flat = flat.exclude("sim_state", "sim_goal").clone()
+    flat.set(IS_DEMO_KEY, torch.ones(flat.shape[0], dtype=torch.bool))
+    sampler = HERSampler(reward_fn, strategy=strategy, k=k)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(flat.shape[0]), sampler=sampler, batch_size=batch_size)
+    buffer.extend(flat)
+    return buffer
+
+
+def sample_mixed(agent_buffer, demo_buffer, batch_size: int, demo_batch_size: int) -> TensorDictBase:
+    """``batch_size`` agent rows then ``demo_batch_size`` demo rows in one TensorDict, with a bool
+    ``is_demo`` mask (paper: N=1024, N_D=128). Both buffers relabel with their own HER sampler."""
+    agent = agent_buffer.sample(batch_size)
+    agent.set(IS_DEMO_KEY, torch.zeros(agent.shape[0], dtype=torch.bool))
+    if demo_batch_size == 0:
+        return agent
+    demo = demo_buffer.sample(demo_batch_size)
+    keys = [k for k in agent.keys(include_nested=True, leaves_only=True) if k != "index"]
+    missing = [k for k in keys if k not in demo.keys(include_nested=True, leaves_only=True)]
+    if missing:
+        raise KeyError(f"sample_mixed: demo batches lack entries {missing} that agent batches have.")
+    return torch.cat([agent.select(*keys), demo.select(*keys)])
