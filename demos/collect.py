@@ -21,7 +21,7 @@ import torch
 import tqdm
 from tensordict import TensorDict
 
-from demos.scripted import Quality, make_demonstrator
+from demos.scripted import DEFAULT_QUALITY, Quality, make_demonstrator
 from torchrl_demo.data.demos import save_demo_set
 from torchrl_demo.envs import FETCH_TASKS
 from torchrl_demo.envs.sim_state import get_sim_state
@@ -120,17 +120,20 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--out", required=True, help="directory of the demo set")
     parser.add_argument("--seed", type=int, default=0)
-    defaults = Quality()
-    parser.add_argument("--action-noise", type=float, default=defaults.action_noise, help="std of Gaussian action noise")
-    parser.add_argument("--hesitation", type=float, default=defaults.hesitation, help="probability of pausing per step")
-    parser.add_argument("--drop", type=float, default=defaults.drop, help="probability per step of opening the fingers while carrying")
-    parser.add_argument("--gain", type=float, default=defaults.gain, help="position gain of the controller")
+    # quality flags default to the task's DEFAULT_QUALITY (demos/scripted.py)
+    parser.add_argument("--action-noise", type=float, default=None, help="std of Gaussian action noise")
+    parser.add_argument("--hesitation", type=float, default=None, help="probability of pausing per step")
+    parser.add_argument("--drop", type=float, default=None, help="probability per step of opening the fingers while carrying")
+    parser.add_argument("--gain", type=float, default=None, help="position gain of the controller")
     parser.add_argument("--only-success", action="store_true", help="keep only successful demos")
     parser.add_argument("--render", type=int, default=0, help="write GIFs of the first N demos")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    quality = Quality(action_noise=args.action_noise, hesitation=args.hesitation, drop=args.drop, gain=args.gain)
+    base = DEFAULT_QUALITY[args.task]
+    quality = Quality(
+        **{f: getattr(base, f) if getattr(args, f) is None else getattr(args, f) for f in ("action_noise", "hesitation", "drop", "gain")}
+    )
     start = time.perf_counter()
     episodes, stats, videos = collect(
         args.task, args.episodes, quality=quality, seed=args.seed, only_success=args.only_success,

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["Quality", "ScriptedDemonstrator", "DEMONSTRATORS", "make_demonstrator"]
+__all__ = ["Quality", "ScriptedDemonstrator", "DEMONSTRATORS", "DEFAULT_QUALITY", "make_demonstrator"]
 
 
 @dataclass
@@ -103,7 +103,7 @@ class PushDemonstrator(ScriptedDemonstrator):
         else:  # push: the gripper goes just behind the block, moved on by the remaining distance
             if dist < 0.015:
                 return np.array([0.0, 0.0, 0.0, -1.0])  # there: hold still
-            target = np.array([*(obj[:2] - (self.behind - 0.03) * direction + min(dist, 0.02) * direction), obj[2]])
+            target = np.array([*(obj[:2] - (self.behind - 0.03) * direction + min(dist, 0.03) * direction), obj[2]])
             # not behind the block any more (it went sideways or past the goal): start over
             behind = np.dot(obj[:2] - grip[:2], direction)
             if dist > 0.03 and (behind < 0.0 or np.linalg.norm(obj[:2] - grip[:2]) > 0.1):
@@ -178,7 +178,19 @@ DEMONSTRATORS = {
 }
 
 
+# Default quality per task: imperfect like the paper's VR demos. Success of 100 demos (seeds
+# 0..99), measured with demos/collect.py: Reach 1.00, Push ~0.73, PickAndPlace ~0.82, Slide ~0.06
+# (exact figures per release in demos/README.md).
+DEFAULT_QUALITY = {
+    "FetchReach-v4": Quality(action_noise=0.1, hesitation=0.05),
+    "FetchPush-v4": Quality(action_noise=0.05, hesitation=0.02),
+    "FetchPickAndPlace-v4": Quality(action_noise=0.1, hesitation=0.05, drop=0.012),
+    "FetchSlide-v4": Quality(action_noise=0.1, hesitation=0.05),
+}
+
+
 def make_demonstrator(task: str, quality: Quality | None = None, seed: int = 0) -> ScriptedDemonstrator:
+    """The scripted demonstrator of ``task`` (``quality`` defaults to ``DEFAULT_QUALITY[task]``)."""
     if task not in DEMONSTRATORS:
         raise ValueError(f"No scripted demonstrator for {task!r}; available: {sorted(DEMONSTRATORS)}.")
-    return DEMONSTRATORS[task](quality, seed)
+    return DEMONSTRATORS[task](quality or DEFAULT_QUALITY[task], seed)
