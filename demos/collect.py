@@ -28,19 +28,23 @@ from torchrl_demo.envs.sim_state import get_sim_state
 
 
 def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[TensorDict, list]:
-    """One episode as ``[T]`` rows with the simulator state at each step's start."""
+    """One episode as ``[T]`` rows with the simulator state (and goal) before and after each step."""
     obs, info = env.reset(seed=seed)
     demonstrator.reset()
     rows, frames = [], []
     T = env.spec.max_episode_steps
+    success = float(env.unwrapped._is_success(obs["achieved_goal"], obs["desired_goal"]))
+    state, goal = get_sim_state(env), env.unwrapped.goal.copy()
     for _ in range(T):
-        state, goal = get_sim_state(env), env.unwrapped.goal.copy()
         if render:
             frames.append(env.render())
         action = demonstrator.act(obs["observation"], obs["desired_goal"])
         nxt, reward, terminated, truncated, info = env.step(action)
-        rows.append((obs, action, state, goal, nxt, reward, terminated, truncated, info["is_success"]))
-        obs = nxt
+        next_state, next_goal = get_sim_state(env), env.unwrapped.goal.copy()
+        rows.append(
+            (obs, action, state, goal, nxt, reward, terminated, truncated, info["is_success"], success, next_state, next_goal)
+        )
+        obs, success, state, goal = nxt, info["is_success"], next_state, next_goal
         if terminated or truncated:
             break
     if render:
@@ -58,6 +62,7 @@ def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[
             "achieved_goal": stack(0, "achieved_goal"),
             "desired_goal": stack(0, "desired_goal"),
             "action": stack(1),
+            "is_success": stack(9),
             "sim_state": stack(2, dtype=torch.float64),
             "sim_goal": stack(3, dtype=torch.float64),
             "next": {
@@ -69,6 +74,8 @@ def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[
                 "truncated": stack(7, dtype=torch.bool).reshape(n, 1),
                 "done": done,
                 "is_success": stack(8),
+                "sim_state": stack(10, dtype=torch.float64),
+                "sim_goal": stack(11, dtype=torch.float64),
             },
         },
         batch_size=[n],

@@ -19,8 +19,12 @@ def demo_episodes(n=4, T=10, first_id=100):
     flat = her_episodes([T] * n, first_id=first_id)
     flat.set("observation", torch.cat([flat["observation"], torch.zeros(n * T, 1)], -1))
     flat.set(("next", "observation"), torch.cat([flat["next", "observation"], torch.zeros(n * T, 1)], -1))
-    flat.set("sim_state", torch.randn(n * T, 7, dtype=torch.float64))
+    states = torch.randn(n, T + 1, 7, dtype=torch.float64)  # s_0 .. s_T of each episode
+    flat.set("sim_state", states[:, :-1].reshape(n * T, 7))
+    flat.set(("next", "sim_state"), states[:, 1:].reshape(n * T, 7))
     flat.set("sim_goal", flat["desired_goal"].double())
+    flat.set(("next", "sim_goal"), flat["desired_goal"].double())
+    flat.set("is_success", torch.zeros(n * T))
     flat.set(("next", "is_success"), torch.zeros(n * T))
     return flat.reshape(n, T)
 
@@ -37,6 +41,12 @@ def test_round_trip_is_identical(tmp_path):
     assert meta2 == meta
     assert (loaded == td.select(*loaded.keys(True, True))).all()
     assert meta["num_episodes"] == 4 and meta["episode_length"] == 10 and meta["keys"]["observation"]["shape"] == [3]
+    assert meta["has_sim_state"]
+    # a set without simulator states (e.g. imported) is valid too, and says so
+    bare = td.exclude("is_success", "sim_state", "sim_goal", ("next", "sim_state"), ("next", "sim_goal"))
+    meta_bare = save(tmp_path / "bare", bare)
+    assert not meta_bare["has_sim_state"]
+    assert load_demo_set(tmp_path / "bare")[0].shape == (4, 10)
     with pytest.raises(FileExistsError, match="overwrite"):
         save(tmp_path / "set", td)
 

@@ -26,6 +26,7 @@ __all__ = [
     "FORMAT",
     "DemoSetError",
     "REQUIRED_KEYS",
+    "SIM_STATE_KEYS",
     "save_demo_set",
     "load_demo_set",
     "make_demo_buffer",
@@ -41,8 +42,6 @@ REQUIRED_KEYS: dict[tuple, torch.dtype] = {
     ("achieved_goal",): torch.float32,
     ("desired_goal",): torch.float32,
     ("action",): torch.float32,
-    ("sim_state",): torch.float64,
-    ("sim_goal",): torch.float64,
     ("next", "observation"): torch.float32,
     ("next", "achieved_goal"): torch.float32,
     ("next", "desired_goal"): torch.float32,
@@ -51,6 +50,15 @@ REQUIRED_KEYS: dict[tuple, torch.dtype] = {
     ("next", "terminated"): torch.bool,
     ("next", "truncated"): torch.bool,
     ("next", "is_success"): torch.float32,
+}
+# Needed to restart episodes from demo states; a set imported from elsewhere may lack them
+# (metadata["has_sim_state"] says which).
+SIM_STATE_KEYS: dict[tuple, torch.dtype] = {
+    ("is_success",): torch.float32,
+    ("sim_state",): torch.float64,
+    ("sim_goal",): torch.float64,
+    ("next", "sim_state"): torch.float64,
+    ("next", "sim_goal"): torch.float64,
 }
 
 
@@ -94,7 +102,9 @@ def save_demo_set(
         raise DemoSetError(f"save_demo_set: episodes must be [num_episodes, T], got batch size {tuple(episodes.batch_size)}.")
     if path.exists() and any(path.iterdir()) and not overwrite:
         raise FileExistsError(f"save_demo_set: {path} exists and is not empty; pass overwrite=True to replace it.")
-    keys = _check_entries(episodes, path, expected_shapes=None)
+    # all simulator-state entries or none: a partial set would be silently dropped otherwise
+    has_sim_state = any(k in _leaf_keys(episodes) for k in SIM_STATE_KEYS)
+    keys = _check_entries(episodes, path, expected_shapes=None, with_sim_state=has_sim_state)
     n_ep, T = episodes.shape
     success = episodes.get(("next", "is_success"))[:, -1]
     metadata = {
@@ -107,24 +117,35 @@ def save_demo_set(
         "generator": generator,
         "seed": seed,
         "versions": _versions(),
+        "has_sim_state": has_sim_state,
         "keys": keys,
         **(extra or {}),
     }
     path.mkdir(parents=True, exist_ok=True)
-    episodes.select(*REQUIRED_KEYS.keys()).memmap(path / "episodes", num_threads=0)
+    episodes.select(*_expected(has_sim_state)).memmap(path / "episodes", num_threads=0)
     (path / "metadata.json").write_text(json.dumps(metadata, indent=2))
     return metadata
 
 
-def _check_entries(episodes: TensorDictBase, path: Path, expected_shapes: dict | None) -> dict[str, Any]:
+def _leaf_keys(td: TensorDictBase) -> set[tuple]:
+    return {(k,) if isinstance(k, str) else tuple(k) for k in td.keys(include_nested=True, leaves_only=True)}
+
+
+def _expected(with_sim_state: bool) -> dict[tuple, torch.dtype]:
+    return {**REQUIRED_KEYS, **(SIM_STATE_KEYS if with_sim_state else {})}
+
+
+def _check_entries(
+    episodes: TensorDictBase, path: Path, expected_shapes: dict | None, with_sim_state: bool
+) -> dict[str, Any]:
     """Checks keys, dtypes, shapes and finiteness; returns ``{key: {"shape", "dtype"}}``."""
-    present = set(episodes.keys(include_nested=True, leaves_only=True))
-    present = {(k,) if isinstance(k, str) else tuple(k) for k in present}
-    missing = [_name(k) for k in REQUIRED_KEYS if k not in present]
+    expected = _expected(with_sim_state)
+    present = _leaf_keys(episodes)
+    missing = [_name(k) for k in expected if k not in present]
     if missing:
-        raise DemoSetError(f"{path}: missing entries {missing}; a demo set needs {[_name(k) for k in REQUIRED_KEYS]}.")
+        raise DemoSetError(f"{path}: missing entries {missing}; a demo set needs {[_name(k) for k in expected]}.")
     keys = {}
-    for key, dtype in REQUIRED_KEYS.items():
+    for key, dtype in expected.items():
         value = episodes.get(key)
         if value.dtype != dtype:
             raise DemoSetError(f"{path}: entry '{_name(key)}' has dtype {value.dtype}, expected {dtype}.")
@@ -158,7 +179,7 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
         metadata = json.loads(meta_file.read_text())
     except json.JSONDecodeError as err:
         raise DemoSetError(f"{meta_file}: not valid JSON ({err}).") from None
-    for field in ("format", "task", "num_episodes", "episode_length", "keys", "versions"):
+    for field in ("format", "task", "num_episodes", "episode_length", "keys", "versions", "has_sim_state"):
         if field not in metadata:
             raise DemoSetError(f"{meta_file}: missing field '{field}'.")
     if metadata["format"] != FORMAT:
@@ -178,7 +199,7 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
         raise DemoSetError(f"{data_dir}: not found (the demo data directory).")
     # tensordict's loader silently zero-extends a truncated file: check sizes before loading
     steps = int(metadata["num_episodes"]) * int(metadata["episode_length"])
-    for key, dtype in REQUIRED_KEYS.items():
+    for key, dtype in _expected(bool(metadata["has_sim_state"])).items():
         file = data_dir.joinpath(*key[:-1], key[-1] + ".memmap")
         entry = metadata["keys"].get(_name(key))
         if entry is None:
@@ -202,7 +223,7 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
         raise DemoSetError(
             f"{data_dir}: holds {tuple(episodes.batch_size)} [episodes, steps], metadata says {expected}."
         )
-    _check_entries(episodes, data_dir, expected_shapes=metadata["keys"])
+    _check_entries(episodes, data_dir, expected_shapes=metadata["keys"], with_sim_state=bool(metadata["has_sim_state"]))
     if env is not None:
         spec = env.observation_spec_unbatched if hasattr(env, "observation_spec_unbatched") else env.observation_spec
         act = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
@@ -235,7 +256,7 @@ def make_demo_buffer(
     agent data goes to its own buffer, so demos are never overwritten.
     """
     flat = episodes.reshape(-1) if episodes.ndim == 2 else episodes
-    flat = flat.exclude("sim_state", "sim_goal").clone()
+    flat = flat.select(*REQUIRED_KEYS).clone()  # simulator states are for resets, not for replay
     flat.set(IS_DEMO_KEY, torch.ones(flat.shape[0], dtype=torch.bool))
     sampler = HERSampler(reward_fn, strategy=strategy, k=k)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(flat.shape[0]), sampler=sampler, batch_size=batch_size)
