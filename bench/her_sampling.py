@@ -113,7 +113,8 @@ def bench_torchrl(size: int, iters: int, gen) -> list[float]:
     # As correct as it allows: goals from ("next", "achieved_goal") = ag(s_{t+1}) .. ag(s_T).
     # It crashes when successive extends differ in size, so it is filled with writes of the
     # same size as the timed ones; it crashes once the full storage is written again, so it is
-    # filled to `size - iters * N_ENVS * T` and stays below full during the timed loop.
+    # filled to half its size at most and the timed loop stops before it is full.
+    iters = min(iters, size // (N_ENVS * T) // 2 - 2)
     rb = HERReplayBuffer(
         reward_fn=reward_fn,
         her_ratio=0.8,
@@ -122,12 +123,31 @@ def bench_torchrl(size: int, iters: int, gen) -> list[float]:
         storage=LazyTensorStorage(size),
         batch_size=BATCH,
     )
-    prefill = max(size - (iters + 2) * N_ENVS * T, N_ENVS * T)
+    prefill = size - (iters + 2) * N_ENVS * T
     fill_td_buffer(rb, prefill, gen, chunk_episodes=N_ENVS)
     rb.sample()
     new = [episodes(N_ENVS, gen) for _ in range(8)]
     i = iter(range(10**9))
     return time_loop(lambda: rb.extend(new[next(i) % 8]), rb.sample, iters)
+
+
+def torchrl_full_rewrite(size: int, gen) -> str:
+    """Fills torchrl's HERReplayBuffer completely, writes once more, samples: what happens."""
+    from torchrl.data import HERReplayBuffer
+
+    reward = SparseGoalReward(0.05)
+    rb = HERReplayBuffer(
+        reward_fn=lambda td: reward(td["next", "achieved_goal"], td["desired_goal"]).unsqueeze(-1),
+        achieved_goal_key=("next", "achieved_goal"), storage=LazyTensorStorage(size), batch_size=BATCH,
+    )
+    fill_td_buffer(rb, size, gen, chunk_episodes=N_ENVS)
+    rb.sample()
+    try:
+        rb.extend(episodes(N_ENVS, gen))
+        rb.sample()
+    except Exception as err:
+        return f"CRASHED: {type(err).__name__}: {err}"
+    return "ok"
 
 
 def bench_sb3(size: int, iters: int, gen) -> list[float]:
@@ -200,6 +220,9 @@ def main() -> None:
             med = statistics.median(times) * 1e3
             medians[(name, size)] = med
             print(f"  {name:<24} size={size:>9,}: median {med:7.3f} ms  (p90 {np.percentile(times, 90) * 1e3:7.3f} ms)")
+    if "torchrl" not in args.skip:
+        small = min(args.sizes)
+        print(f"  torchrl.HERReplayBuffer  size={small:>9,}, full and written again: {torchrl_full_rewrite(small, torch.Generator().manual_seed(1))}")
     print("ratios (peer median / ours median, same size):")
     for (name, size), med in medians.items():
         if name not in ("ours", "storage.get only") and ("ours", size) in medians:
