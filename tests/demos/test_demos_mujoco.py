@@ -67,3 +67,42 @@ def test_restored_state_reproduces_observation_and_trajectory(task):
         assert np.float32(reward) == ep["next", "reward"][t, 0]
     with pytest.raises(ValueError, match="state must have shape"):
         set_sim_state(env, np.zeros(3), ep["sim_goal"][0].numpy())
+
+
+def test_render_writes_gifs(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    probe = subprocess.run(
+        [sys.executable, "-c", "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
+         "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); assert e.render().shape[-1] == 3"],
+        env=env, capture_output=True,
+    )
+    if probe.returncode != 0:
+        pytest.skip(f"no headless OpenGL here (MUJOCO_GL={env['MUJOCO_GL']})")
+    out = subprocess.run(
+        [sys.executable, "-m", "demos.collect", "--task", "FetchReach-v4", "--episodes", "2", "--out",
+         str(tmp_path / "r"), "--render", "1", "--no-progress"],
+        env=env, capture_output=True, text=True, check=True,
+    ).stdout
+    assert "1 GIFs" in out
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(tmp_path / "r" / "demo_000.gif")
+    assert len(frames) == 51 and frames[0].ndim == 3
+
+
+def test_demos_feed_the_normaliser():
+    from torchrl_demo.data.demos import make_demo_buffer
+    from torchrl_demo.envs import fetch_reward_fn
+    from torchrl_demo.modules import make_actor_critic
+    from torchrl_demo.trainers import update_normalizers
+
+    demos, _, _ = collect("FetchPush-v4", 2, quality=DEFAULT_QUALITY["FetchPush-v4"], seed=0, progress=False)
+    buffer = make_demo_buffer(demos, fetch_reward_fn("FetchPush-v4"), batch_size=32)
+    _, actor, _ = make_actor_critic(25, 3, -torch.ones(4), torch.ones(4), hidden=(8,))
+    update_normalizers(actor, buffer.sampler, demos.reshape(-1))
+    assert int(actor.obs_norm.count) == 100 and int(actor.goal_norm.count) == 100
+    assert torch.allclose(actor.obs_norm.mean, demos["observation"].reshape(-1, 25).mean(0), atol=0.05)
