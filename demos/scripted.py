@@ -55,6 +55,15 @@ class ScriptedDemonstrator:
         self.phase = 0
         self.dropped = False
 
+    behind = 0.05  # m behind the object's centre along the push direction
+
+    def _push_line(self, obj: np.ndarray, goal: np.ndarray):
+        """Distance object -> goal (xy), unit push direction, and the point behind the object."""
+        to_goal = goal[:2] - obj[:2]
+        dist = float(np.linalg.norm(to_goal))
+        direction = to_goal / dist if dist > 1e-6 else np.zeros(2)
+        return dist, direction, np.array([*(obj[:2] - self.behind * direction), obj[2]])
+
     def _move(self, target: np.ndarray, grip: np.ndarray) -> np.ndarray:
         return np.clip(self.quality.gain * (target - grip), -1.0, 1.0)
 
@@ -82,14 +91,11 @@ class PushDemonstrator(ScriptedDemonstrator):
     """Goes behind the block (on the far side from the goal), lowers, and pushes it to the goal."""
 
     task = "FetchPush-v4"
-    behind = 0.06  # m behind the block's centre along the push direction
+    behind = 0.06
 
     def plan(self, obs, goal):
         grip, obj = obs[0:3], obs[3:6]
-        to_goal = goal[:2] - obj[:2]
-        dist = np.linalg.norm(to_goal)
-        direction = to_goal / dist if dist > 1e-6 else np.zeros(2)
-        start = np.array([*(obj[:2] - self.behind * direction), obj[2]])
+        dist, direction, start = self._push_line(obj, goal)
         if self.phase == 0:  # above the start point (rising first, so as not to drag the block)
             target = start + np.array([0.0, 0.0, 0.08])
             if grip[2] < obj[2] + 0.06 and np.linalg.norm(grip[:2] - target[:2]) > 0.02:
@@ -146,14 +152,10 @@ class SlideDemonstrator(ScriptedDemonstrator):
     grows with the distance (a crude, often wrong guess of the friction: demos mostly fail)."""
 
     task = "FetchSlide-v4"
-    behind = 0.05
 
     def plan(self, obs, goal):
         grip, obj = obs[0:3], obs[3:6]
-        to_goal = goal[:2] - obj[:2]
-        dist = np.linalg.norm(to_goal)
-        direction = to_goal / dist if dist > 1e-6 else np.zeros(2)
-        start = np.array([*(obj[:2] - self.behind * direction), obj[2]])
+        dist, direction, start = self._push_line(obj, goal)
         if self.phase == 0:
             target = start + np.array([0.0, 0.0, 0.05])
             if np.linalg.norm(grip[:2] - target[:2]) < 0.01:
