@@ -149,7 +149,8 @@ def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimize
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"load_checkpoint: no checkpoint at {path}.")
-    state = torch.load(path, weights_only=False, map_location="cpu")
+    # weights_only: a checkpoint holds tensors, numbers, strings and containers only; it cannot run code
+    state = torch.load(path, weights_only=True, map_location="cpu")
     for key in ("loss", "optim", "extra"):
         if key not in state:
             raise ValueError(f"load_checkpoint: {path} has no {key!r} entry; not a torchrl-demo checkpoint.")
