@@ -25,6 +25,7 @@ from demos.scripted import DEFAULT_QUALITY, Quality, make_demonstrator
 from torchrl_demo.data.demos import save_demo_set
 from torchrl_demo.envs import FETCH_TASKS
 from torchrl_demo.envs.sim_state import get_sim_state
+from torchrl_demo.trainers import save_gif
 
 
 def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[TensorDict, list]:
@@ -91,9 +92,9 @@ def collect(
     discarded until ``episodes`` successful ones are found (at most ``max_attempts`` tries)."""
     import gymnasium as gym
 
-    from torchrl_demo.envs.fetch import _register
+    from torchrl_demo.envs.fetch import register_fetch_envs
 
-    _register()
+    register_fetch_envs()
     env = gym.make(task, render_mode="rgb_array" if render else None)
     demonstrator = make_demonstrator(task, quality, seed)
     kept, videos, attempts, successes = [], [], 0, 0
@@ -155,9 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     out = Path(args.out)
     for i, frames in enumerate(videos):
-        import imageio.v2 as imageio
-
-        imageio.mimsave(out / f"demo_{i:03d}.gif", frames, duration=1 / 25)
+        save_gif(frames, out / f"demo_{i:03d}.gif")
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(
         f"{args.task}: {meta['num_episodes']} demos, success rate {meta['success_rate']:.2f} "

@@ -81,8 +81,9 @@ class TrainConfig:
     """Seed of torch and of the envs."""
     threads: int = 1
     """torch intra-op threads."""
-    state_every: int = 5
-    """Epochs between resumable states (replay buffer + checkpoint) in out_dir/<run_id>/state; 0: never."""
+    state_every: int = 1
+    """Epochs between resumable states (replay buffer + checkpoint) in out_dir/<run_id>/state; 0: never.
+    With 1, a resumed run's metrics have no gaps and no duplicates."""
 
 
 @dataclass
@@ -107,6 +108,9 @@ class LogConfig:
     """Local directory for checkpoints (one sub-directory per run)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    video_every: int = 0
+    """Epochs between evaluation videos (GIF of one deterministic episode, logged to MLflow); 0: none.
+    Needs headless OpenGL: MUJOCO_GL=egl or osmesa."""
     resume: str | None = None
     """Run id to resume from out_dir/<run_id>/state, logging to the same MLflow run; the other
     options must match the saved run's (train.epochs may grow)."""
@@ -124,7 +128,9 @@ class Config:
 
 
 # Options that may differ between a run and its resumption.
-RESUMABLE_CHANGES = ("train.epochs", "train.target_success", "train.state_every", "log.progress", "log.resume")
+RESUMABLE_CHANGES = (
+    "train.epochs", "train.target_success", "train.state_every", "log.progress", "log.resume", "log.video_every",
+)
 
 
 def flatten(cfg, prefix: str = "") -> dict[str, object]:

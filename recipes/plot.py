@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 
 import matplotlib
 
@@ -22,6 +23,23 @@ def curve(client: mlflow.MlflowClient, run_id: str, key: str) -> tuple[list[int]
     return [m.step for m in history], [m.value for m in history]
 
 
+def plot_curves(series: dict[str, tuple[list[int], list[float]]], out: str | Path, title: str) -> Path:
+    """Success-rate curves ``{label: (env_steps, values)}`` as a PNG; dotted for ``train/`` series."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, (steps, values) in series.items():
+        ax.plot(steps, values, ":" if "train/" in label else "-", label=label)
+    ax.axhline(0.9, color="grey", lw=0.5)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return Path(out)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_ids", nargs="+")
@@ -30,21 +48,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--title", default=None)
     args = parser.parse_args(argv)
     client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    series = {}
     for run_id in args.run_ids:
-        run = client.get_run(run_id)
-        label = run.info.run_name or run_id
-        for key, style in (("eval/success_rate", "-"), ("train/success_rate", ":")):
-            steps, values = curve(client, run_id, key)
-            ax.plot(steps, values, style, label=f"{label} {key}")
-    ax.axhline(0.9, color="grey", lw=0.5)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(args.title or ", ".join(args.run_ids))
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(args.out, dpi=120)
+        label = client.get_run(run_id).info.run_name or run_id
+        for key in ("eval/success_rate", "train/success_rate"):
+            series[f"{label} {key}"] = curve(client, run_id, key)
+    plot_curves(series, args.out, args.title or ", ".join(args.run_ids))
     print(f"wrote {args.out}")
 
 

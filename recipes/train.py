@@ -16,7 +16,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import mlflow
 import torch
 import tqdm
 import tyro
@@ -26,9 +25,12 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
 from recipes.config import RESUMABLE_CHANGES, Config, flatten
+from recipes.plot import plot_curves
 from recipes.presets import presets
+from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler
-from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
+from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
+from torchrl_demo.envs.fetch import register_fetch_envs
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss
 from torchrl_demo.trainers import (
@@ -36,14 +38,14 @@ from torchrl_demo.trainers import (
     evaluate,
     final_step_success,
     load_training_state,
+    render_episode,
     save_checkpoint,
+    save_gif,
     save_training_state,
     split_episodes,
     update,
     update_normalizers,
 )
-
-DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
 
 @dataclass
@@ -126,6 +128,7 @@ def _check_resumable(saved: dict, given: dict) -> None:
 def _check_episode_length(cfg: Config) -> None:
     import gymnasium as gym
 
+    register_fetch_envs()
     limit = gym.spec(cfg.env.task).max_episode_steps
     if limit != cfg.env.max_episode_steps:
         raise ValueError(
@@ -138,17 +141,16 @@ def main(cfg: Config) -> dict:
     """Trains, logs to MLflow, and returns a summary (final/best success, env steps, run id)."""
     c = build(cfg)
     uri = cfg.log.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
-    mlflow.set_tracking_uri(uri)
-    mlflow.set_experiment(cfg.log.experiment or cfg.env.task)
-    run_name = cfg.log.run_name or f"{cfg.log.method}-{cfg.env.task}-s{cfg.train.seed}"
     T = cfg.env.max_episode_steps
     history: list[dict] = []
     env_steps = updates = start_epoch = 0
     best = -1.0
+    pending_metrics = None
     if cfg.log.resume:
         extra = load_training_state(Path(cfg.log.out_dir) / cfg.log.resume, loss=c.loss, optim=c.optim, buffer=c.buffer)
         _check_resumable(extra["config"], flatten(cfg))
         start_epoch, env_steps, updates, best = extra["epoch"], extra["env_steps"], extra["updates"], extra["best"]
+        pending_metrics = extra.get("metrics")
         if start_epoch >= cfg.train.epochs:
             raise ValueError(
                 f"--log.resume {cfg.log.resume}: the run already did {start_epoch} epochs; pass --train.epochs "
@@ -157,16 +159,28 @@ def main(cfg: Config) -> dict:
         # fresh episodes, not a replay of the first epoch's goals
         c.env.set_seed(cfg.train.seed + 1000 * start_epoch)
         c.collector.reset()
-    with mlflow.start_run(run_id=cfg.log.resume, run_name=None if cfg.log.resume else run_name) as run:
-        if not cfg.log.resume:
-            mlflow.set_tags({"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed})
-            mlflow.log_params({k: str(v) for k, v in flatten(cfg).items()})
-        run_dir = Path(cfg.log.out_dir) / run.info.run_id
-        ckpt = run_dir / "checkpoint.pt"
-        start = time.perf_counter()
-        steps_at_start = env_steps
-        bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
-        batches = iter(c.collector)
+    tracker = Tracker(
+        uri=uri,
+        experiment=cfg.log.experiment or cfg.env.task,
+        run_name=cfg.log.run_name or f"{cfg.log.method}-{cfg.env.task}-s{cfg.train.seed}",
+        out_dir=cfg.log.out_dir,
+        resume_run_id=cfg.log.resume,
+    )
+    if not cfg.log.resume:
+        tracker.set_tags({"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit()})
+        tracker.log_params(flatten(cfg))
+    elif pending_metrics is not None and env_steps not in tracker.logged_steps("train/epoch"):
+        # killed after saving its state but before logging that epoch: log it now, exactly once
+        tracker.log_metrics(pending_metrics, step=env_steps)
+    run_dir = tracker.run_dir
+    ckpt = run_dir / "checkpoint.pt"
+    video_env = FetchEnv(cfg.env.task, render_mode="rgb_array") if cfg.log.video_every else None
+    start = time.perf_counter()
+    steps_at_start = env_steps
+    bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
+    batches = iter(c.collector)
+    status = "FAILED"
+    try:
         for epoch in bar:
             t_epoch = time.perf_counter()
             train_success, terms = [], []
@@ -200,7 +214,6 @@ def main(cfg: Config) -> dict:
                 mean = sum(t[key] for t in terms) / len(terms)
                 name = f"loss/{key[5:]}" if key.startswith("loss_") else f"train/{key}"
                 metrics[name] = mean
-            mlflow.log_metrics(metrics, step=env_steps)
             history.append(metrics)
             improved = ev["success_rate"] > best
             best = max(best, ev["success_rate"])
@@ -210,29 +223,48 @@ def main(cfg: Config) -> dict:
                 save_checkpoint(ckpt.with_name("best.pt"), loss=c.loss, optim=c.optim, extra=extra)
             stop = cfg.train.target_success is not None and ev["success_rate"] >= cfg.train.target_success
             last = stop or epoch + 1 == cfg.train.epochs
+            # state first, then metrics: a resumed run logs each epoch exactly once
             if cfg.train.state_every and ((epoch + 1) % cfg.train.state_every == 0 or last):
-                save_training_state(run_dir, loss=c.loss, optim=c.optim, buffer=c.buffer, extra=extra)
+                save_training_state(run_dir, loss=c.loss, optim=c.optim, buffer=c.buffer, extra={**extra, "metrics": metrics})
+            tracker.log_metrics(metrics, step=env_steps)
+            if video_env is not None and ((epoch + 1) % cfg.log.video_every == 0 or last):
+                gif = run_dir / "videos" / f"epoch_{epoch + 1:04d}.gif"
+                save_gif(render_episode(video_env, c.policy, T), gif)
+                tracker.log_artifact(gif, "videos")
             bar.set_postfix(
                 success=f"{ev['success_rate']:.2f}", steps=env_steps, sps=f"{metrics['time/steps_per_second']:.0f}"
             )
             if stop:
                 break
-        mlflow.log_artifact(str(ckpt), artifact_path="checkpoints")
-        mlflow.log_artifact(str(ckpt.with_name("best.pt")), artifact_path="checkpoints")
+        status = "FINISHED"
+    finally:
         c.collector.shutdown()
         c.eval_env.close()
-        summary = {
-            "run_id": run.info.run_id,
-            "tracking_uri": uri,
-            "final_success": history[-1]["eval/success_rate"],
-            "best_success": best,
-            "env_steps": env_steps,
-            "updates": updates,
-            "epochs": len(history),
-            "wall_seconds": time.perf_counter() - start,
-            "history": history,
-        }
-    return summary
+        if video_env is not None:
+            video_env.close()
+        if status == "FINISHED":
+            for name in ("checkpoint.pt", "best.pt"):
+                tracker.log_artifact(run_dir / name, "checkpoints")
+            steps = [m["train/env_steps"] for m in history]
+            curve = plot_curves(
+                {k: (steps, [m[k] for m in history]) for k in ("eval/success_rate", "train/success_rate")},
+                run_dir / "learning_curve.png",
+                f"{cfg.log.method} {cfg.env.task} seed {cfg.train.seed}",
+            )
+            tracker.log_artifact(curve, "plots")
+        tracker.end(status)
+    return {
+        "run_id": tracker.run_id,
+        "tracking_uri": uri,
+        "tracking_online": tracker.online,
+        "final_success": history[-1]["eval/success_rate"],
+        "best_success": best,
+        "env_steps": env_steps,
+        "updates": updates,
+        "epochs": len(history),
+        "wall_seconds": time.perf_counter() - start,
+        "history": history,
+    }
 
 
 def cli(args: list[str] | None = None) -> Config:

@@ -1,6 +1,7 @@
 """Every option of the recipe reaches the object it configures; the recipe learns FetchReach."""
 
 import dataclasses
+import re
 import subprocess
 import sys
 
@@ -71,7 +72,7 @@ BUILD_CHECKED = {
 MAIN_CHECKED = {
     "train.updates_per_cycle", "train.target_success", "eval.n_test_rollouts", "log.tracking_uri",
     "log.experiment", "log.run_name", "log.method", "log.out_dir", "log.progress", "env.parallel",
-    "train.state_every", "log.resume",
+    "train.state_every", "log.resume", "log.video_every",
 }
 
 
@@ -128,13 +129,17 @@ def test_main_plumbing(tmp_path):
     assert run.info.run_name == "plumbing-run"
     assert mlflow.get_experiment(run.info.experiment_id).name == "plumbing"
     assert run.data.tags["method"] == "her-test" and run.data.tags["task"] == "FetchReach-v4"
+    assert run.data.tags["seed"] == "7" and re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", run.data.tags["git_commit"])
     assert run.data.params == {k: str(v) for k, v in flatten(cfg).items()}
     for key in ("eval/success_rate", "train/success_rate", "loss/actor", "loss/value", "train/q_value",
                 "train/env_steps", "train/updates", "time/steps_per_second"):
         assert key in run.data.metrics, key
     assert (tmp_path / "ckpt" / summary["run_id"] / "checkpoint.pt").exists()
     artifacts = [a.path for a in mlflow.MlflowClient().list_artifacts(summary["run_id"], "checkpoints")]
-    assert "checkpoints/checkpoint.pt" in artifacts
+    assert "checkpoints/checkpoint.pt" in artifacts and "checkpoints/best.pt" in artifacts
+    assert [a.path for a in mlflow.MlflowClient().list_artifacts(summary["run_id"], "plots")] == ["plots/learning_curve.png"]
+    local = (tmp_path / "ckpt" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()
+    assert len(local) == 2  # every epoch's metrics are also kept locally
     # target_success stops after the first epoch that reaches it
     stop = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, target_success=0.0))
     try:
@@ -247,3 +252,156 @@ def test_evaluate_success_rate_is_exact():
     done[4::5] = True
     flat.set(("next", "done"), done)
     assert final_step_success(flat) == 0.9
+
+
+def test_unreachable_tracking_server_does_not_stop_training(tmp_path):
+    import socket
+    import warnings as w
+
+    with socket.socket() as s:  # a free port with nothing listening
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cfg = custom_config(tmp_path)
+    cfg.train = dataclasses.replace(cfg.train, epochs=1)
+    cfg.log = dataclasses.replace(cfg.log, tracking_uri=f"http://127.0.0.1:{port}")
+    threads = torch.get_num_threads()
+    try:
+        with w.catch_warnings(record=True) as caught:
+            w.simplefilter("always")
+            summary = main(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert not summary["tracking_online"] and summary["epochs"] == 1
+    messages = [str(x.message) for x in caught if issubclass(x.category, RuntimeWarning)]
+    assert any(f"127.0.0.1:{port} failed while starting the run" in m for m in messages)
+    run_dir = tmp_path / "ckpt" / summary["run_id"]
+    assert (run_dir / "metrics.jsonl").exists() and (run_dir / "checkpoint.pt").exists()
+
+
+def test_kill_and_resume_loses_nothing(tmp_path):
+    """SIGKILL a run in a subprocess after a saved state, resume it, check counters and history."""
+    import os
+    import signal
+    import time as t
+
+    cfg = custom_config(tmp_path)
+    args = [
+        sys.executable, "-m", "recipes.train", "reach-baselines", "--env.num-envs", "3", "--train.epochs", "30",
+        "--train.cycles", "3", "--train.episodes-per-env", "2", "--train.updates-per-cycle", "3",
+        "--train.batch-size", "64", "--train.buffer-size", "5000", "--train.seed", "7", "--eval.n-test-rollouts", "3",
+        "--eval.num-envs", "2", "--log.tracking-uri", cfg.log.tracking_uri, "--log.out-dir", cfg.log.out_dir,
+        "--log.no-progress",
+    ]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = t.time() + 300
+        state = None
+        while t.time() < deadline and state is None:
+            found = list((tmp_path / "ckpt").glob("*/state/checkpoint.pt"))
+            state = found[0] if found else None
+            t.sleep(0.2)
+        assert state is not None, "no state was saved"
+        t.sleep(1.0)  # let it get into the next epoch, then kill it mid-epoch
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    run_id = state.parents[1].name
+    per_epoch = 3 * 3 * 2 * 50
+    state_dir = state.parents[1]
+    saved = next(p / "checkpoint.pt" for p in (state_dir / "state", state_dir / "state.old") if (p / "checkpoint.pt").exists())
+    saved_epoch = torch.load(saved, weights_only=True)["extra"]["epoch"]
+    total = saved_epoch + 2
+    resumed = cli(args[3:] + ["--log.resume", run_id, "--train.epochs", str(total)])
+    threads = torch.get_num_threads()
+    try:
+        summary = main(resumed)
+    finally:
+        torch.set_num_threads(threads)
+    assert summary["run_id"] == run_id and summary["env_steps"] == total * per_epoch
+    mlflow.set_tracking_uri(cfg.log.tracking_uri)
+    steps = sorted(m.step for m in mlflow.MlflowClient().get_metric_history(run_id, "train/epoch"))
+    assert steps == [per_epoch * (i + 1) for i in range(total)], steps  # no gaps, no duplicates
+    c = build(resumed)
+    torch.set_num_threads(threads)
+    from torchrl_demo.trainers import load_training_state
+
+    load_training_state(tmp_path / "ckpt" / run_id, loss=c.loss, optim=c.optim, buffer=c.buffer)
+    assert len(c.buffer) == min(total * per_epoch, 5000)  # the buffer survived the kill and kept growing
+    c.collector.shutdown()
+
+
+def _gl_available() -> bool:
+    import os
+
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    probe = subprocess.run(
+        [sys.executable, "-c", "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
+         "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); e.render()"],
+        env=env, capture_output=True,
+    )
+    return probe.returncode == 0
+
+
+def test_mlflow_server_serves_the_run_with_video_and_curve(tmp_path, monkeypatch):
+    """A tiny run (with a video), then a real `mlflow server` on 127.0.0.1 over the same store."""
+    import json
+    import os
+    import socket
+    import time as t
+    import urllib.request
+
+    if not _gl_available():
+        pytest.skip("no headless OpenGL for the evaluation video")
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+    monkeypatch.chdir(tmp_path)  # the sqlite store's artifacts go to ./mlruns
+    cfg = custom_config(tmp_path)
+    cfg.train = dataclasses.replace(cfg.train, epochs=1)
+    cfg.log = dataclasses.replace(cfg.log, video_every=1)
+    threads = torch.get_num_threads()
+    try:
+        summary = main(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mlflow_bin = os.path.join(os.path.dirname(sys.executable), "mlflow")
+    server = subprocess.Popen(
+        [mlflow_bin, "server", "--backend-store-uri", cfg.log.tracking_uri, "--host", "127.0.0.1", "--port", str(port),
+         "--workers", "1"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    base = f"http://127.0.0.1:{port}/api/2.0/mlflow"
+
+    def get(path):
+        with urllib.request.urlopen(f"{base}/{path}", timeout=10) as r:
+            return json.loads(r.read())
+
+    try:
+        deadline = t.time() + 120
+        while True:
+            try:
+                run = get(f"runs/get?run_id={summary['run_id']}")["run"]
+                break
+            except OSError:
+                if t.time() > deadline or server.poll() is not None:
+                    raise
+                t.sleep(0.5)
+        params = {p["key"]: p["value"] for p in run["data"]["params"]}
+        assert params["agent.gamma"] == "0.9" and params["log.video_every"] == "1"
+        metrics = {m["key"] for m in run["data"]["metrics"]}
+        assert {"eval/success_rate", "loss/value", "time/steps_per_second"} <= metrics
+        listed = {}
+        for folder in ("checkpoints", "videos", "plots"):
+            files = get(f"artifacts/list?run_id={summary['run_id']}&path={folder}").get("files", [])
+            listed[folder] = sorted(f["path"] for f in files)
+        assert listed == {
+            "checkpoints": ["checkpoints/best.pt", "checkpoints/checkpoint.pt"],
+            "videos": ["videos/epoch_0001.gif"],
+            "plots": ["plots/learning_curve.png"],
+        }
+    finally:
+        server.terminate()
+        server.wait(timeout=30)

@@ -37,7 +37,7 @@ def export_minari(demo_dir: str | Path, dataset_id: str, *, author: str = "torch
     """Writes the demo set in ``demo_dir`` as the local Minari dataset ``dataset_id``."""
     import gymnasium as gym
 
-    from torchrl_demo.envs.fetch import _register
+    from torchrl_demo.envs.fetch import register_fetch_envs
 
     minari, EpisodeBuffer = _minari()
     episodes, meta = load_demo_set(demo_dir)
@@ -61,7 +61,7 @@ def export_minari(demo_dir: str | Path, dataset_id: str, *, author: str = "torch
                 infos=infos or None,
             )
         )
-    _register()
+    register_fetch_envs()
     env = gym.make(meta["task"])
     try:
         return minari.create_dataset_from_buffers(

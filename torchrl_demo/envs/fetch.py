@@ -20,14 +20,14 @@ from torchrl.envs import EnvBase, ParallelEnv
 
 from torchrl_demo.envs.rewards import SparseGoalReward
 
-__all__ = ["FETCH_TASKS", "FetchEnv", "make_fetch_env", "fetch_reward_fn"]
+__all__ = ["FETCH_TASKS", "FetchEnv", "make_fetch_env", "fetch_reward_fn", "register_fetch_envs"]
 
 FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4")
 _OBS_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
-def _register() -> None:
-    # Every process that builds a Fetch env must register gymnasium-robotics' ids.
+def register_fetch_envs() -> None:
+    """Registers gymnasium-robotics' ids; every process that builds a Fetch env must call it."""
     import gymnasium as gym
     import gymnasium_robotics
 
@@ -49,6 +49,8 @@ class FetchEnv(EnvBase):
         num_envs: ``None`` for one unbatched env (batch size ``[]``), or ``n`` copies stepped in
             this process (batch size ``[n]``).
         device: device of the returned tensors.
+        render_mode: gymnasium render mode of the copies (``"rgb_array"`` for videos; needs
+            ``MUJOCO_GL=egl`` or ``osmesa`` without a display).
 
     Entries (float32; also under ``"next"``): ``observation``, ``achieved_goal``,
     ``desired_goal``, ``is_success`` (``info["is_success"]``); ``reward`` ``[..., 1]``;
@@ -58,18 +60,20 @@ class FetchEnv(EnvBase):
     ``compute_reward`` and the MuJoCo model/data).
     """
 
-    def __init__(self, task: str, *, num_envs: int | None = None, device: str | torch.device = "cpu"):
+    def __init__(
+        self, task: str, *, num_envs: int | None = None, device: str | torch.device = "cpu", render_mode: str | None = None
+    ):
         _check_task(task)
         if num_envs is not None and num_envs < 1:
             raise ValueError(f"FetchEnv: num_envs must be None or >= 1, got {num_envs}.")
         import gymnasium as gym
 
-        _register()
+        register_fetch_envs()
         self.task = task
         self._batched = num_envs is not None
         n = num_envs or 1
         super().__init__(device=device, batch_size=torch.Size([n]) if self._batched else torch.Size([]))
-        self.gym_envs = [gym.make(task) for _ in range(n)]
+        self.gym_envs = [gym.make(task, render_mode=render_mode) for _ in range(n)]
         self.max_episode_steps = self.gym_envs[0].spec.max_episode_steps
         self._seeds: list[int | None] = [None] * n
         space = self.gym_envs[0].observation_space
@@ -182,7 +186,7 @@ def fetch_reward_fn(task: str) -> SparseGoalReward:
     _check_task(task)
     import gymnasium as gym
 
-    _register()
+    register_fetch_envs()
     env = gym.make(task)
     try:
         if getattr(env.unwrapped, "reward_type", "sparse") != "sparse":

@@ -26,7 +26,9 @@ __all__ = [
     "final_step_success",
     "load_checkpoint",
     "load_training_state",
+    "render_episode",
     "save_checkpoint",
+    "save_gif",
     "save_training_state",
     "split_episodes",
     "update",
@@ -133,6 +135,31 @@ def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[st
         "return": float(torch.cat(returns)[:num_episodes].mean()),
         "episodes": int(success_t.numel()),
     }
+
+
+@torch.no_grad()
+def render_episode(env, policy, max_steps: int) -> list:
+    """RGB frames of one deterministic episode of the first copy of a :class:`FetchEnv` built with
+    ``render_mode="rgb_array"`` (``max_steps + 1`` frames)."""
+    from torchrl.envs.utils import step_mdp
+
+    td = env.reset()
+    frames = [env.gym_envs[0].render()]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(max_steps):
+            td = env.step(policy(td))
+            frames.append(env.gym_envs[0].render())
+            td = step_mdp(td)
+    return frames
+
+
+def save_gif(frames: list, path: str | Path, fps: int = 25) -> Path:
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, frames, duration=1 / fps)
+    return path
 
 
 def save_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, extra: dict[str, Any]) -> Path:
