@@ -104,6 +104,8 @@ class LogConfig:
     """MLflow run name; default: '<method>-<task>-s<seed>'."""
     method: str = "her"
     """Method tag logged with the run (her = DDPG+HER without demonstrations)."""
+    group: str | None = None
+    """Group tag shared by the runs of one sweep (e.g. the seeds of a comparison); `report --group` selects it."""
     out_dir: str = "runs"
     """Local directory for checkpoints (one sub-directory per run)."""
     progress: bool = True

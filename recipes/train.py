@@ -167,7 +167,8 @@ def main(cfg: Config) -> dict:
         resume_run_id=cfg.log.resume,
     )
     if not cfg.log.resume:
-        tracker.set_tags({"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit()})
+        tags = {"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit()}
+        tracker.set_tags({**tags, **({"group": cfg.log.group} if cfg.log.group else {})})
         tracker.log_params(flatten(cfg))
     elif pending_metrics is not None and env_steps not in tracker.logged_steps("train/epoch"):
         # killed after saving its state but before logging that epoch: log it now, exactly once

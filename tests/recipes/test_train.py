@@ -55,6 +55,7 @@ def custom_config(tmp_path) -> Config:
         experiment="plumbing",
         run_name="plumbing-run",
         method="her-test",
+        group="plumbing-sweep",
         out_dir=str(tmp_path / "ckpt"),
         progress=False,
     )
@@ -72,7 +73,7 @@ BUILD_CHECKED = {
 MAIN_CHECKED = {
     "train.updates_per_cycle", "train.target_success", "eval.n_test_rollouts", "log.tracking_uri",
     "log.experiment", "log.run_name", "log.method", "log.out_dir", "log.progress", "env.parallel",
-    "train.state_every", "log.resume", "log.video_every",
+    "train.state_every", "log.resume", "log.video_every", "log.group",
 }
 
 
@@ -129,6 +130,7 @@ def test_main_plumbing(tmp_path):
     assert run.info.run_name == "plumbing-run"
     assert mlflow.get_experiment(run.info.experiment_id).name == "plumbing"
     assert run.data.tags["method"] == "her-test" and run.data.tags["task"] == "FetchReach-v4"
+    assert run.data.tags["group"] == "plumbing-sweep"
     assert run.data.tags["seed"] == "7" and re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", run.data.tags["git_commit"])
     assert run.data.params == {k: str(v) for k, v in flatten(cfg).items()}
     for key in ("eval/success_rate", "train/success_rate", "loss/actor", "loss/value", "train/q_value",
