@@ -96,3 +96,22 @@ def test_keys_can_be_renamed():
     td.rename_key_(("next", "desired_goal"), ("next", "goal"))
     loss.set_keys(desired_goal="goal")
     assert "loss_value" in loss(td).keys()
+
+
+def test_corrupt_and_mismatched_checkpoints_are_clear_errors(tmp_path):
+    from torchrl_demo.trainers import DDPGOptimizers, load_checkpoint, save_checkpoint
+
+    loss, _ = make()
+    optim = DDPGOptimizers.adam(loss, actor_lr=1e-3, critic_lr=1e-3)
+    path = save_checkpoint(tmp_path / "ok.pt", loss=loss, optim=optim, extra={"epoch": 1})
+    assert load_checkpoint(path, loss=loss, optim=optim) == {"epoch": 1}
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="bad.pt is not a readable checkpoint"):
+        load_checkpoint(bad, loss=loss)
+    _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(16,))
+    other = GoalDDPGLoss(actor, critic)
+    with pytest.raises(ValueError, match=r"(?s)ok.pt does not match these networks/optimisers: .*size mismatch for actor.net.0.weight"):
+        load_checkpoint(path, loss=other)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt", loss=loss)

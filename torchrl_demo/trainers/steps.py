@@ -176,14 +176,20 @@ def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimize
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"load_checkpoint: no checkpoint at {path}.")
-    # weights_only: a checkpoint holds tensors, numbers, strings and containers only; it cannot run code
-    state = torch.load(path, weights_only=True, map_location="cpu")
+    try:
+        # weights_only: a checkpoint holds tensors, numbers, strings and containers only; it cannot run code
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # corrupt, truncated, or holding objects weights_only refuses
+        raise ValueError(f"load_checkpoint: {path} is not a readable checkpoint ({type(err).__name__}: {err}).") from None
     for key in ("loss", "optim", "extra"):
-        if key not in state:
+        if not isinstance(state, dict) or key not in state:
             raise ValueError(f"load_checkpoint: {path} has no {key!r} entry; not a torchrl-demo checkpoint.")
-    loss.load_state_dict(state["loss"])
-    if optim is not None:
-        optim.load_state_dict(state["optim"])
+    try:
+        loss.load_state_dict(state["loss"])
+        if optim is not None:
+            optim.load_state_dict(state["optim"])
+    except (RuntimeError, ValueError, KeyError) as err:
+        raise ValueError(f"load_checkpoint: {path} does not match these networks/optimisers: {err}") from None
     return state["extra"]
 
 
