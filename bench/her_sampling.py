@@ -165,7 +165,7 @@ def bench_sb3(size: int, iters: int, gen) -> list[float]:
     rng = np.random.default_rng(0)
     per_env = rb.buffer_size  # SB3 stores [buffer_size // n_envs, n_envs]
     for obs in (rb.observations, rb.next_observations):
-        for key, arr in obs.items():
+        for arr in obs.values():
             arr[:] = rng.random(arr.shape, dtype=np.float32)
     rb.actions[:] = rng.random(rb.actions.shape, dtype=np.float32)
     starts = (np.arange(per_env) // T) * T

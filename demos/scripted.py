@@ -123,7 +123,7 @@ class PickAndPlaceDemonstrator(ScriptedDemonstrator):
     task = "FetchPickAndPlace-v4"
 
     def plan(self, obs, goal):
-        grip, obj, fingers = obs[0:3], obs[3:6], obs[9:11]
+        grip, obj = obs[0:3], obs[3:6]
         gripper = 1.0
         if self.phase == 0:  # above the block, fingers open
             target = obj + np.array([0.0, 0.0, 0.05])

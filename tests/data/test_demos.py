@@ -5,7 +5,6 @@ import warnings
 
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from tests.data.test_her import GOAL, episodes as her_episodes
