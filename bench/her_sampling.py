@@ -1,6 +1,8 @@
 """HER sampling cost, side by side: ours vs torchrl.data.HERReplayBuffer vs SB3 HerReplayBuffer.
 
-Each buffer is filled with FetchPush-shaped transitions (observation 25, goals 3, action 4,
+"ours" is ``HERSampler`` in a ``TensorDictReplayBuffer`` over ``PackedTensorStorage`` (the
+recipe's buffer); "ours on LazyTensorStorage" shows the same sampler over TorchRL's default
+storage. Each buffer is filled with FetchPush-shaped transitions (observation 25, goals 3, action 4,
 episodes of 50 steps), then, as in training, one episode batch (2 envs x 50 steps) is written
 before each ``sample(1024)``; only ``sample`` is timed (its cost includes whatever the buffer
 does lazily after a write). Prints medians and ratios.
@@ -26,7 +28,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_demo.data import HERSampler
+from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.envs import SparseGoalReward
 
 OBS, GOAL, ACT, T, N_ENVS, BATCH = 25, 3, 4, 50, 2, 1024
@@ -76,9 +78,9 @@ def time_loop(write, sample, iters: int) -> list[float]:
     return times
 
 
-def bench_ours(size: int, iters: int, gen) -> list[float]:
+def bench_ours(size: int, iters: int, gen, storage_cls=PackedTensorStorage) -> list[float]:
     rb = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(size), sampler=HERSampler(SparseGoalReward(0.05), k=4), batch_size=BATCH
+        storage=storage_cls(size), sampler=HERSampler(SparseGoalReward(0.05), k=4), batch_size=BATCH
     )
     fill_td_buffer(rb, size, gen, chunk_episodes=2000)
     rb.sample()  # reads the layout of the prefill once
@@ -87,9 +89,13 @@ def bench_ours(size: int, iters: int, gen) -> list[float]:
     return time_loop(lambda: rb.extend(new[next(i) % 8]), rb.sample, iters)
 
 
+def bench_ours_lazy_storage(size: int, iters: int, gen) -> list[float]:
+    return bench_ours(size, iters, gen, storage_cls=LazyTensorStorage)
+
+
 def bench_storage_read(size: int, iters: int, gen) -> list[float]:
-    """The part every TorchRL buffer pays: ``LazyTensorStorage.get`` of 1024 random rows."""
-    storage = LazyTensorStorage(size)
+    """The storage part of a sample: ``PackedTensorStorage.get`` of 1024 random rows."""
+    storage = PackedTensorStorage(size)
     chunk = 100_000 if size >= 100_000 else size
     for start in range(0, size, chunk):
         storage.set(torch.arange(start, start + chunk), episodes(chunk // T, gen))
@@ -202,6 +208,7 @@ def main() -> None:
     peers = {
         "ours": bench_ours,
         "storage.get only": bench_storage_read,
+        "ours on LazyTensorStorage": bench_ours_lazy_storage,
         "torchrl.HERReplayBuffer": bench_torchrl,
         "sb3.HerReplayBuffer": bench_sb3,
     }
@@ -225,12 +232,15 @@ def main() -> None:
         print(f"  torchrl.HERReplayBuffer  size={small:>9,}, full and written again: {torchrl_full_rewrite(small, torch.Generator().manual_seed(1))}")
     print("ratios (peer median / ours median, same size):")
     for (name, size), med in medians.items():
-        if name not in ("ours", "storage.get only") and ("ours", size) in medians:
+        if name not in ("ours", "storage.get only", "ours on LazyTensorStorage") and ("ours", size) in medians:
             print(f"  {name:<24} size={size:>9,}: {med / medians[('ours', size)]:6.2f}x")
     ours = sorted(size for (name, size) in medians if name == "ours")
     if len(ours) >= 2:
         lo, hi = ours[0], ours[-1]
         print(f"ours, size {hi:,} vs {lo:,}: {medians[('ours', hi)] / medians[('ours', lo)]:.2f}x")
+        lazy = "ours on LazyTensorStorage"
+        if (lazy, hi) in medians and (lazy, lo) in medians:
+            print(f"{lazy}, size {hi:,} vs {lo:,}: {medians[(lazy, hi)] / medians[(lazy, lo)]:.2f}x")
         if ("storage.get only", hi) in medians and ("storage.get only", lo) in medians:
             own_hi = medians[("ours", hi)] - medians[("storage.get only", hi)]
             own_lo = medians[("ours", lo)] - medians[("storage.get only", lo)]

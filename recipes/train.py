@@ -21,14 +21,14 @@ import tqdm
 import tyro
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
 from recipes.config import RESUMABLE_CHANGES, Config, flatten
 from recipes.plot import plot_curves
 from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
-from torchrl_demo.data import HERSampler
+from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.fetch import register_fetch_envs
 from torchrl_demo.modules import GoalExploration, make_actor_critic
@@ -100,7 +100,7 @@ def build(cfg: Config) -> Components:
     )
     sampler = HERSampler(fetch_reward_fn(cfg.env.task), strategy=cfg.her.strategy, k=cfg.her.k)
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size
+        storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size
     )
     frames = cfg.env.num_envs * cfg.train.episodes_per_env * cfg.env.max_episode_steps
     collector = Collector(

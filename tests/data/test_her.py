@@ -294,3 +294,22 @@ def test_replay_buffer_ensemble_does_not_silently_skip_relabelling():
     with pytest.raises(RuntimeError, match="previous batch was not relabelled"):
         for _ in range(3):
             ensemble.sample()
+
+
+def test_packed_storage_holds_the_same_data_and_works_with_her(tmp_path):
+    from torchrl_demo.data import PackedTensorStorage
+
+    data = episodes([10] * 5)
+    rb, _ = make_rb(capacity=64, storage_cls=PackedTensorStorage, batch_size=2048)
+    rb.extend(data)
+    stored = rb.storage.get(torch.arange(50))
+    assert (stored.exclude("index") == data).all()
+    obs = rb.storage._storage.get("observation")
+    assert not obs.is_contiguous() and obs.stride(0) > obs.shape[1]  # a column slice of a packed buffer
+    for i in range(5, 12):  # keeps working when full and wrapped
+        rb.extend(episodes([10], first_id=i))
+        check_future(rb.sample(), {e: 10 for e in range(12)})
+    rb.dumps(tmp_path / "rb")
+    rb2, _ = make_rb(capacity=64, storage_cls=PackedTensorStorage, batch_size=2048)
+    rb2.loads(tmp_path / "rb")
+    assert (rb2.storage.get(torch.arange(64)) == rb.storage.get(torch.arange(64))).all()
