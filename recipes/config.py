@@ -79,8 +79,8 @@ class TrainConfig:
     """Stop after the first epoch whose eval/success_rate reaches this value (None: run all epochs)."""
     seed: int = 0
     """Seed of torch and of the envs."""
-    threads: int = 1
-    """torch intra-op threads."""
+    threads: int | None = None
+    """torch intra-op threads (None: torch's default, one per core)."""
     state_every: int = 1
     """Epochs between resumable states (replay buffer + checkpoint) in out_dir/<run_id>/state; 0: never.
     With 1, a resumed run's metrics have no gaps and no duplicates."""

@@ -12,6 +12,7 @@ normalisers -> gradient steps -> target update), an evaluation, a checkpoint and
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,7 +66,8 @@ def build(cfg: Config) -> Components:
     """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
     _check_episode_length(cfg)
     torch.manual_seed(cfg.train.seed)
-    torch.set_num_threads(cfg.train.threads)
+    if cfg.train.threads is not None:
+        torch.set_num_threads(cfg.train.threads)
     env = make_fetch_env(cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel, seed=cfg.train.seed)
     eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=cfg.train.seed + 100_000)
     action_spec = env.action_spec_unbatched
@@ -283,4 +285,5 @@ if __name__ == "__main__":
     )
     store = uri[len("sqlite:///"):] if uri.startswith("sqlite:///") else None
     if store is not None:
-        print(f"Browse it: mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000")
+        mlflow_bin = os.path.join(os.path.dirname(sys.executable), "mlflow")
+        print(f"Browse it: {mlflow_bin} ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000")
