@@ -88,6 +88,12 @@ class Tracker:
     def log_artifact(self, path: str | Path, artifact_path: str) -> None:
         self._call("logging an artifact", mlflow.log_artifact, str(path), artifact_path=artifact_path)
 
+    def local_history(self) -> list[dict]:
+        """Every metrics row logged for this run (all processes of a resumed run), in order."""
+        if not self._local.exists():
+            return []
+        return [json.loads(line) for line in self._local.read_text().splitlines()]
+
     def logged_steps(self, key: str) -> list[int]:
         """Steps at which ``key`` was logged (from MLflow if reachable, else the local file)."""
         if self.online:
@@ -95,9 +101,7 @@ class Tracker:
                 return [m.step for m in mlflow.MlflowClient().get_metric_history(self.run_id, key)]
             except Exception as err:  # noqa: BLE001
                 self._report(err, "reading the metric history")
-        if not self._local.exists():
-            return []
-        return [row["step"] for row in map(json.loads, self._local.read_text().splitlines()) if key in row]
+        return [row["step"] for row in self.local_history() if key in row]
 
     def end(self, status: str = "FINISHED") -> None:
         self._call("ending the run", mlflow.end_run, status=status)

@@ -248,9 +248,10 @@ def main(cfg: Config) -> dict:
         if status == "FINISHED":
             for name in ("checkpoint.pt", "best.pt"):
                 tracker.log_artifact(run_dir / name, "checkpoints")
-            steps = [m["train/env_steps"] for m in history]
+            rows = tracker.local_history()  # the whole run, also across resumptions
+            steps = [m["step"] for m in rows]
             curve = plot_curves(
-                {k: (steps, [m[k] for m in history]) for k in ("eval/success_rate", "train/success_rate")},
+                {k: (steps, [m[k] for m in rows]) for k in ("eval/success_rate", "train/success_rate")},
                 run_dir / "learning_curve.png",
                 f"{cfg.log.method} {cfg.env.task} seed {cfg.train.seed}",
             )
