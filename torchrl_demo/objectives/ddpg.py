@@ -11,6 +11,7 @@ from torch.func import functional_call
 from torchrl.objectives import LossModule
 
 from torchrl_demo.modules.networks import GoalActor, GoalCritic
+from torchrl_demo.objectives.bc import bc_loss, q_filter
 
 __all__ = ["GoalDDPGLoss"]
 
@@ -27,6 +28,13 @@ class GoalDDPGLoss(LossModule):
     critic's weights detached (the actor loss never moves the critic). Both terms can be summed
     and back-propagated at once.
 
+    With demonstrations (Nair et al. 2018; baselines' ``bc_loss``/``q_filter``), rows flagged by
+    ``is_demo`` also enter ``loss_actor`` through a behaviour-cloning term:
+    ``loss_actor = lambda_rl * (-mean Q(s, pi) + action_l2 * mean (pi/max_u)^2)
+    + lambda_bc * sum_demo ||pi(s) - a||^2 * 1[Q(s, a) > Q(s, pi(s))]`` (the indicator only with
+    ``q_filter=True``). The paper: ``lambda_rl = 1e-3``, ``lambda_bc = 1 / N_D``. The critic loss
+    stays the MSE over all rows, demos included.
+
     Targets are explicit copies of the networks (sharing the normalisers); update them with
     :meth:`update_targets` (``polyak = 0.95`` is baselines', i.e. TorchRL's ``tau = 0.05``).
 
@@ -39,6 +47,9 @@ class GoalDDPGLoss(LossModule):
         clip_target: clip targets to ``[-1/(1-gamma), 0]`` (valid for rewards in ``[-1, 0]``).
         action_l2: weight of the action penalty.
         polyak: default coefficient of :meth:`update_targets`.
+        lambda_rl: weight of the RL part of the actor loss (paper: 1e-3 with demos, 1 without).
+        lambda_bc: weight of the behaviour-cloning sum over demo rows (paper: 1/N_D); 0 disables it.
+        q_filter: clone only demo rows where ``Q(s, a) > Q(s, pi(s))``.
     """
 
     @dataclass
@@ -51,6 +62,7 @@ class GoalDDPGLoss(LossModule):
             action: the action taken at ``t``.
             reward: reward of the transition.
             terminated: true terminal states (no bootstrap); truncation is ignored on purpose.
+            is_demo: bool mask of demonstration rows (read only when ``lambda_bc > 0``).
         """
 
         observation: NestedKey = "observation"
@@ -58,6 +70,7 @@ class GoalDDPGLoss(LossModule):
         action: NestedKey = "action"
         reward: NestedKey = ("next", "reward")
         terminated: NestedKey = ("next", "terminated")
+        is_demo: NestedKey = "is_demo"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -71,6 +84,9 @@ class GoalDDPGLoss(LossModule):
         clip_target: bool = True,
         action_l2: float = 1.0,
         polyak: float = 0.95,
+        lambda_rl: float = 1.0,
+        lambda_bc: float = 0.0,
+        q_filter: bool = True,
     ):
         super().__init__()
         if not 0.0 < gamma < 1.0:
@@ -88,6 +104,9 @@ class GoalDDPGLoss(LossModule):
         if not 0.0 <= polyak <= 1.0:
             raise ValueError(f"GoalDDPGLoss: polyak must be in [0, 1], got {polyak!r}.")
         self.polyak = float(polyak)
+        if lambda_rl < 0 or lambda_bc < 0:
+            raise ValueError(f"GoalDDPGLoss: lambda_rl and lambda_bc must be >= 0, got {lambda_rl!r}, {lambda_bc!r}.")
+        self.lambda_rl, self.lambda_bc, self.q_filter = float(lambda_rl), float(lambda_bc), bool(q_filter)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -125,17 +144,30 @@ class GoalDDPGLoss(LossModule):
         loss_value = (target - q).pow(2).mean()
         pi, q_pi = self.actor_terms(td)
         scaled = (pi - self.actor.scale.center) / self.actor.scale.half_range
-        loss_actor = -q_pi.mean() + self.action_l2 * scaled.pow(2).mean()
-        return TensorDict(
-            {
-                "loss_actor": loss_actor,
-                "loss_value": loss_value,
-                "q_value": q.detach().mean(),
-                "q_pi": q_pi.detach().mean(),
-                "target_value": target.mean(),
-            },
-            batch_size=[],
-        )
+        loss_actor = self.lambda_rl * (-q_pi.mean() + self.action_l2 * scaled.pow(2).mean())
+        out = {
+            "loss_value": loss_value,
+            "q_value": q.detach().mean(),
+            "q_pi": q_pi.detach().mean(),
+            "target_value": target.mean(),
+        }
+        if self.lambda_bc > 0:
+            demo = td.get(k.is_demo, None)
+            if demo is None:
+                raise KeyError(
+                    f"GoalDDPGLoss: lambda_bc={self.lambda_bc} needs the demo mask {k.is_demo!r} in the batch "
+                    "(torchrl_demo.data.demos.sample_mixed writes it)."
+                )
+            demo = demo.reshape(-1).bool()
+            action = td.get(k.action)
+            keep = q_filter(q[demo], q_pi[demo]) if self.q_filter else torch.ones(int(demo.sum()), dtype=torch.bool)
+            loss_bc = bc_loss(pi[demo], action[demo], keep)
+            loss_actor = loss_actor + self.lambda_bc * loss_bc
+            out["loss_bc"] = loss_bc.detach()
+            out["demo_rows"] = demo.sum().to(torch.float32)
+            out["q_filter_pass"] = keep.float().mean() if keep.numel() else torch.zeros(())
+        out["loss_actor"] = loss_actor
+        return TensorDict(out, batch_size=[])
 
     @torch.no_grad()
     def update_targets(self, polyak: float | None = None) -> None:

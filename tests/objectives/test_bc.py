@@ -1,0 +1,104 @@
+"""Q-filtered behaviour cloning: pure functions on hand-built values, and inside GoalDDPGLoss."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_demo.modules import make_actor_critic
+from torchrl_demo.objectives import GoalDDPGLoss, bc_loss, q_filter
+
+
+def test_q_filter_is_strict_and_detached():
+    q_demo = torch.tensor([[1.0], [-1.0], [0.0]], requires_grad=True)
+    q_pi = torch.zeros(3, 1, requires_grad=True)
+    mask = q_filter(q_demo, q_pi)
+    assert mask.tolist() == [True, False, False] and not mask.requires_grad
+    with pytest.raises(ValueError, match="same shape"):
+        q_filter(torch.zeros(3, 1), torch.zeros(2, 1))
+
+
+def test_bc_loss_sums_masked_rows():
+    pi = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    a = torch.tensor([[1.0, 0.0], [0.0, 0.0]])
+    assert bc_loss(pi, a).item() == 3.0
+    assert bc_loss(pi, a, torch.tensor([True, False])).item() == 1.0
+    assert bc_loss(pi, a, torch.tensor([False, False])).item() == 0.0
+
+
+def batch(n=6, n_demo=4):
+    td = TensorDict(
+        {
+            "observation": torch.randn(n, 3),
+            "desired_goal": torch.randn(n, 2),
+            "action": torch.rand(n, 2) * 2 - 1,
+            "is_demo": torch.arange(n) >= n - n_demo,
+            "next": {
+                "observation": torch.randn(n, 3),
+                "desired_goal": torch.randn(n, 2),
+                "reward": -torch.ones(n, 1),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
+    return td
+
+
+def linear_critic_loss(**kw):
+    # no hidden layer: Q = w . [obs, goal, action]; w = 1 on the first action entry only, so
+    # Q(s, a) > Q(s, pi(s)) exactly where a_0 > pi_0
+    _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(16,))
+    critic.net = torch.nn.Sequential(torch.nn.Linear(3 + 2 + 2, 1))
+    with torch.no_grad():
+        critic.net[0].weight.zero_()
+        critic.net[0].bias.zero_()
+        critic.net[0].weight[0, 5] = 1.0
+    return GoalDDPGLoss(actor, critic, **kw)
+
+
+def test_q_filtered_bc_term_in_the_actor_loss():
+    loss = linear_critic_loss(lambda_rl=1e-3, lambda_bc=0.25, q_filter=True, action_l2=1.0)
+    td = batch()
+    out = loss(td)
+    pi = loss.actor(td["observation"], td["desired_goal"]).detach()
+    demo = td["is_demo"]
+    keep = td["action"][demo, 0] > pi[demo, 0]
+    expected_bc = ((pi[demo] - td["action"][demo]).pow(2).sum(-1) * keep).sum()
+    assert torch.allclose(out["loss_bc"], expected_bc)
+    assert out["demo_rows"] == 4 and torch.isclose(out["q_filter_pass"], keep.float().mean())
+    q_pi = pi[:, 0:1]
+    expected_actor = 1e-3 * (-q_pi.mean() + pi.pow(2).mean()) + 0.25 * expected_bc
+    assert torch.allclose(out["loss_actor"], expected_actor, atol=1e-6)
+
+
+def test_without_q_filter_every_demo_row_is_cloned():
+    loss = linear_critic_loss(lambda_rl=0.0, lambda_bc=1.0, q_filter=False)
+    td = batch()
+    out = loss(td)
+    pi = loss.actor(td["observation"], td["desired_goal"])
+    expected = (pi[td["is_demo"]] - td["action"][td["is_demo"]]).pow(2).sum()
+    assert torch.allclose(out["loss_bc"], expected.detach()) and out["q_filter_pass"] == 1.0
+
+
+def test_bc_gradient_reaches_the_actor_and_not_the_critic():
+    # baselines PR #740: the BC loss was silently overwritten; here it must move the actor
+    loss = linear_critic_loss(lambda_rl=0.0, lambda_bc=1.0, q_filter=False)
+    td = batch()
+    loss(td)["loss_actor"].backward()
+    grads = [p.grad.clone() for p in loss.actor.net.parameters()]
+    assert any(g.abs().sum() > 0 for g in grads)
+    assert all(p.grad is None or not p.grad.any() for p in loss.critic.parameters())
+    loss.zero_grad()
+    pi = loss.actor(td["observation"], td["desired_goal"])
+    (pi[td["is_demo"]] - td["action"][td["is_demo"]]).pow(2).sum().backward()
+    for g, p in zip(grads, loss.actor.net.parameters()):
+        assert torch.allclose(g, p.grad, atol=1e-6)
+
+
+def test_bc_needs_the_demo_mask_and_valid_weights():
+    loss = linear_critic_loss(lambda_bc=0.1)
+    with pytest.raises(KeyError, match="needs the demo mask 'is_demo'"):
+        loss(batch().exclude("is_demo"))
+    assert "loss_bc" not in linear_critic_loss()(batch().exclude("is_demo")).keys()
+    with pytest.raises(ValueError, match="lambda_rl and lambda_bc"):
+        linear_critic_loss(lambda_bc=-1.0)
