@@ -49,6 +49,12 @@ class AgentConfig:
     """Lower bound on the normaliser std."""
     norm_clip: float = 5.0
     """Normalised inputs are clipped to +-norm_clip."""
+    lambda_rl: float = 1.0
+    """Weight of the RL part of the actor loss (the paper: 1e-3 with demonstrations)."""
+    lambda_bc: float = 0.0
+    """Weight of the behaviour-cloning sum over demo rows (the paper: 1/N_D); 0: no BC loss."""
+    q_filter: bool = True
+    """Clone a demo action only where the critic rates it above the actor's (the Q-filter)."""
 
 
 @dataclass
@@ -59,6 +65,14 @@ class ExploreConfig:
     """Noise std (gaussian) or half-width (uniform), as a fraction of the action range's half-width."""
     random_eps: float = 0.3
     """Probability of a uniformly random action at each step."""
+
+
+@dataclass
+class DemoConfig:
+    path: str | None = None
+    """Demo set directory (format: demos/README.md; make one with `python -m demos.collect`); None: no demos."""
+    batch_size: int = 128
+    """Demo rows added to every batch (N_D), relabelled by their own HER sampler."""
 
 
 @dataclass
@@ -124,6 +138,7 @@ class Config:
     her: HERConfig = field(default_factory=HERConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     explore: ExploreConfig = field(default_factory=ExploreConfig)
+    demo: DemoConfig = field(default_factory=DemoConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     log: LogConfig = field(default_factory=LogConfig)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from recipes.config import AgentConfig, Config, EnvConfig, ExploreConfig, TrainConfig
+from recipes.config import AgentConfig, Config, DemoConfig, EnvConfig, ExploreConfig, TrainConfig
 
 TASKS = {
     "reach": "FetchReach-v4",
@@ -31,6 +31,16 @@ def paper(task: str) -> Config:
     )
 
 
+def ours(task: str, demo_path: str) -> Config:
+    """The paper's method ("Ours"): its hyperparameters, N_D=128 demo rows per batch relabelled by
+    HER, actor loss 1e-3 * RL + (1/N_D) * Q-filtered BC."""
+    cfg = paper(task)
+    cfg.demo = DemoConfig(path=demo_path, batch_size=128)
+    cfg.agent = dataclasses.replace(cfg.agent, lambda_rl=1e-3, lambda_bc=1.0 / 128, q_filter=True)
+    cfg.log = dataclasses.replace(cfg.log, method="ours")
+    return cfg
+
+
 def reach_ci() -> Config:
     """A few-minute FetchReach run that must reach 90% success (used by the CI learning test)."""
     cfg = baselines("FetchReach-v4")
@@ -43,5 +53,10 @@ def presets() -> dict[str, tuple[str, Config]]:
     for short, task in TASKS.items():
         out[f"{short}-baselines"] = (f"{task}, " + baselines.__doc__.split(":")[0].strip(), baselines(task))
         out[f"{short}-paper"] = (f"{task}, Nair et al. (2018) hyperparameters", paper(task))
+        demo_path = f"demos/data/{short.replace('-', '_')}_100"
+        out[f"{short}-ours"] = (
+            f"{task}, the paper's method with the demo set in {demo_path} (make it with python -m demos.collect)",
+            ours(task, demo_path),
+        )
     out["reach-ci"] = ("FetchReach-v4, short run that stops at 90% eval success", reach_ci())
     return out

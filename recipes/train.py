@@ -30,6 +30,7 @@ from recipes.plot import plot_curves
 from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
+from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
 from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.fetch import register_fetch_envs
 from torchrl_demo.modules import GoalExploration, make_actor_critic
@@ -60,6 +61,8 @@ class Components:
     sampler: HERSampler
     buffer: TensorDictReplayBuffer
     collector: Collector
+    demos: TensorDictReplayBuffer | None = None
+    demo_metadata: dict | None = None
 
 
 def build(cfg: Config) -> Components:
@@ -96,6 +99,9 @@ def build(cfg: Config) -> Components:
         clip_target=cfg.agent.clip_target,
         action_l2=cfg.agent.action_l2,
         polyak=cfg.agent.polyak,
+        lambda_rl=cfg.agent.lambda_rl,
+        lambda_bc=cfg.agent.lambda_bc,
+        q_filter=cfg.agent.q_filter,
     )
     optim = DDPGOptimizers.adam(
         loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay
@@ -112,7 +118,17 @@ def build(cfg: Config) -> Components:
         total_frames=frames * cfg.train.cycles * cfg.train.epochs,
         auto_register_policy_transforms=False,
     )
-    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector)
+    demos = demo_metadata = None
+    if cfg.demo.path is not None:
+        episodes, demo_metadata = load_demo_set(cfg.demo.path, task=cfg.env.task, env=env)
+        demos = make_demo_buffer(
+            episodes, sampler.reward_fn, batch_size=cfg.demo.batch_size, strategy=cfg.her.strategy, k=cfg.her.k
+        )
+        # demos feed the normaliser too, as in baselines
+        update_normalizers(actor, demos.sampler, episodes.reshape(-1))
+    elif cfg.agent.lambda_bc > 0:
+        raise ValueError("agent.lambda_bc > 0 needs demonstrations: set --demo.path.")
+    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos, demo_metadata)
 
 
 def _extra(cfg: Config, epoch: int, env_steps: int, updates: int, best: float) -> dict:
@@ -170,8 +186,15 @@ def main(cfg: Config) -> dict:
     )
     if not cfg.log.resume:
         tags = {"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit()}
-        tracker.set_tags({**tags, **({"group": cfg.log.group} if cfg.log.group else {})})
+        if cfg.log.group:
+            tags["group"] = cfg.log.group
+        if c.demo_metadata is not None:
+            tags.update(demo_set=cfg.demo.path, demo_success_rate=c.demo_metadata["success_rate"],
+                        demo_episodes=c.demo_metadata["num_episodes"])
+        tracker.set_tags(tags)
         tracker.log_params(flatten(cfg))
+        if c.demo_metadata is not None:
+            tracker.log_artifact(Path(cfg.demo.path) / "metadata.json", "demos")
     elif pending_metrics is not None and env_steps not in tracker.logged_steps("train/epoch"):
         # killed after saving its state but before logging that epoch: log it now, exactly once
         tracker.log_metrics(pending_metrics, step=env_steps)
@@ -196,7 +219,12 @@ def main(cfg: Config) -> dict:
                 c.buffer.extend(episodes)
                 update_normalizers(c.loss.actor, c.sampler, episodes)
                 # learn: n gradient steps on relabelled batches, then one target update
-                terms.append(update(c.loss, c.optim, c.buffer, cfg.train.updates_per_cycle))
+                terms.append(
+                    update(
+                        c.loss, c.optim, c.buffer, cfg.train.updates_per_cycle, demo_buffer=c.demos,
+                        batch_size=cfg.train.batch_size, demo_batch_size=cfg.demo.batch_size,
+                    )
+                )
                 updates += cfg.train.updates_per_cycle
                 c.collector.update_policy_weights_()
             ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T)

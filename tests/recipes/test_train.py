@@ -77,8 +77,46 @@ MAIN_CHECKED = {
 }
 
 
+DEMO_CHECKED = {"agent.lambda_rl", "agent.lambda_bc", "agent.q_filter", "demo.path", "demo.batch_size"}
+
+
 def test_every_config_field_is_checked():
-    assert set(flatten(Config())) == BUILD_CHECKED | MAIN_CHECKED
+    assert set(flatten(Config())) == BUILD_CHECKED | MAIN_CHECKED | DEMO_CHECKED
+
+
+def test_demo_plumbing(tmp_path):
+    from demos.collect import collect
+    from demos.scripted import DEFAULT_QUALITY
+    from torchrl_demo.data.demos import save_demo_set
+
+    demos, _, _ = collect("FetchReach-v4", 2, quality=DEFAULT_QUALITY["FetchReach-v4"], seed=0, progress=False)
+    save_demo_set(tmp_path / "demos", demos, task="FetchReach-v4", generator={"name": "test"}, seed=0)
+    cfg = custom_config(tmp_path)
+    cfg.train = dataclasses.replace(cfg.train, epochs=1)
+    cfg.demo = dataclasses.replace(cfg.demo, path=str(tmp_path / "demos"), batch_size=16)
+    cfg.agent = dataclasses.replace(cfg.agent, lambda_rl=0.01, lambda_bc=0.5, q_filter=False)
+    threads = torch.get_num_threads()
+    try:
+        c = build(cfg)
+        assert (c.loss.lambda_rl, c.loss.lambda_bc, c.loss.q_filter) == (0.01, 0.5, False)
+        assert len(c.demos) == 100 and c.demos._batch_size == 16
+        assert int(c.loss.actor.obs_norm.count) == 100  # the demos fed the normaliser
+        c.collector.shutdown()
+        summary = main(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    history = summary["history"][-1]
+    assert history["train/demo_rows"] == 16 and "loss/bc" in history and history["train/q_filter_pass"] == 1.0
+    mlflow.set_tracking_uri(cfg.log.tracking_uri)
+    run = mlflow.get_run(summary["run_id"])
+    assert run.data.tags["demo_set"] == str(tmp_path / "demos") and run.data.tags["demo_episodes"] == "2"
+    assert [a.path for a in mlflow.MlflowClient().list_artifacts(summary["run_id"], "demos")] == ["demos/metadata.json"]
+    no_demos = dataclasses.replace(cfg, demo=dataclasses.replace(cfg.demo, path=None))
+    with pytest.raises(ValueError, match="needs demonstrations: set --demo.path"):
+        build(no_demos)
+    torch.set_num_threads(threads)
+    ours = cli(["push-ours"])
+    assert ours.demo.path == "demos/data/push_100" and ours.agent.lambda_bc == 1 / 128 and ours.log.method == "ours"
 
 
 def test_build_plumbing(tmp_path):

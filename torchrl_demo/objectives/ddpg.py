@@ -111,6 +111,14 @@ class GoalDDPGLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
+    @property
+    def in_keys(self) -> list:
+        """Entries :meth:`forward` reads."""
+        k = self.tensor_keys
+        keys = [k.observation, k.desired_goal, k.action, self._next(k.observation), self._next(k.desired_goal),
+                k.reward, k.terminated]
+        return keys + ([k.is_demo] if self.lambda_bc > 0 else [])
+
     def _next(self, key: NestedKey) -> tuple:
         return ("next",) + ((key,) if isinstance(key, str) else tuple(key))
 

@@ -93,16 +93,31 @@ def update_normalizers(actor: GoalActor, sampler: HERSampler, episodes: TensorDi
 
 
 def update(
-    loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer, num_updates: int
+    loss: GoalDDPGLoss,
+    optim: DDPGOptimizers,
+    buffer: ReplayBuffer,
+    num_updates: int,
+    *,
+    demo_buffer: ReplayBuffer | None = None,
+    batch_size: int | None = None,
+    demo_batch_size: int = 0,
 ) -> dict[str, float]:
-    """``num_updates`` gradient steps on batches from ``buffer``, then one target update
-    (with ``loss.polyak``).
+    """``num_updates`` gradient steps on batches from ``buffer`` (plus ``demo_batch_size`` rows of
+    ``demo_buffer`` per batch, flagged ``is_demo``), then one target update (``loss.polyak``).
 
     Returns the mean of each loss/metric term over the steps.
     """
+    from torchrl_demo.data.demos import sample_mixed
+
+    if demo_buffer is not None and batch_size is None:
+        raise ValueError("update: with a demo_buffer, give batch_size (agent rows per batch).")
     totals: dict[str, float] = {}
     for _ in range(num_updates):
-        out = loss(buffer.sample())
+        if demo_buffer is None:
+            batch = buffer.sample(batch_size) if batch_size else buffer.sample()
+        else:
+            batch = sample_mixed(buffer, demo_buffer, batch_size, demo_batch_size, keys=loss.in_keys)
+        out = loss(batch)
         optim.actor.zero_grad(set_to_none=True)
         optim.critic.zero_grad(set_to_none=True)
         (out["loss_actor"] + out["loss_value"]).backward()
