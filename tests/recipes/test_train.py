@@ -445,3 +445,26 @@ def test_mlflow_server_serves_the_run_with_video_and_curve(tmp_path, monkeypatch
     finally:
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_tracking_store_failing_mid_run_does_not_stop_training(tmp_path, monkeypatch):
+    import warnings as w
+
+    cfg = custom_config(tmp_path)
+
+    def gone(*args, **kwargs):
+        raise ConnectionError("server went away")
+
+    monkeypatch.setattr(mlflow, "log_metrics", gone)  # the run started; then every metric write fails
+    threads = torch.get_num_threads()
+    try:
+        with w.catch_warnings(record=True) as caught:
+            w.simplefilter("always")
+            summary = main(cfg)
+    finally:
+        torch.set_num_threads(threads)
+    assert summary["epochs"] == 2 and summary["tracking_online"]
+    messages = [str(x.message) for x in caught if issubclass(x.category, RuntimeWarning)]
+    assert sum("failed while logging metrics (ConnectionError: server went away)" in m for m in messages) == 1
+    local = (tmp_path / "ckpt" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()
+    assert len(local) == 2
