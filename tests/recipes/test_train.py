@@ -95,16 +95,12 @@ def test_demo_plumbing(tmp_path):
     cfg.train = dataclasses.replace(cfg.train, epochs=1)
     cfg.demo = dataclasses.replace(cfg.demo, path=str(tmp_path / "demos"), batch_size=16)
     cfg.agent = dataclasses.replace(cfg.agent, lambda_rl=0.01, lambda_bc=0.5, q_filter=False)
-    threads = torch.get_num_threads()
-    try:
-        c = build(cfg)
-        assert (c.loss.lambda_rl, c.loss.lambda_bc, c.loss.q_filter) == (0.01, 0.5, False)
-        assert len(c.demos) == 100 and c.demos._batch_size == 16
-        assert int(c.loss.actor.obs_norm.count) == 100  # the demos fed the normaliser
-        c.collector.shutdown()
-        summary = main(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    c = build(cfg)
+    assert (c.loss.lambda_rl, c.loss.lambda_bc, c.loss.q_filter) == (0.01, 0.5, False)
+    assert len(c.demos) == 100 and c.demos._batch_size == 16
+    assert int(c.loss.actor.obs_norm.count) == 100  # the demos fed the normaliser
+    c.collector.shutdown()
+    summary = main(cfg)
     history = summary["history"][-1]
     assert history["train/demo_rows"] == 16 and "loss/bc" in history and history["train/q_filter_pass"] == 1.0
     mlflow.set_tracking_uri(cfg.log.tracking_uri)
@@ -114,19 +110,14 @@ def test_demo_plumbing(tmp_path):
     no_demos = dataclasses.replace(cfg, demo=dataclasses.replace(cfg.demo, path=None))
     with pytest.raises(ValueError, match="needs demonstrations: set --demo.path"):
         build(no_demos)
-    torch.set_num_threads(threads)
     ours = cli(["push-ours"])
     assert ours.demo.path == "demos/data/push_100" and ours.agent.lambda_bc == 1 / 128 and ours.log.method == "ours"
 
 
 def test_build_plumbing(tmp_path):
     cfg = custom_config(tmp_path)
-    threads = torch.get_num_threads()
-    try:
-        c = build(cfg)
-        assert torch.get_num_threads() == 1
-    finally:
-        torch.set_num_threads(threads)
+    c = build(cfg)
+    assert torch.get_num_threads() == 1
     assert c.env.task == "FetchReach-v4" and c.env.batch_size == torch.Size([3])
     assert c.eval_env.batch_size == torch.Size([2])
     assert c.sampler.strategy == "episode" and c.sampler.k == 3.0
@@ -145,7 +136,6 @@ def test_build_plumbing(tmp_path):
     assert c.collector.total_frames == 3 * 2 * 50 * 2 * 2
     # seed reaches the envs: same seed, same first goals
     again = build(cfg)
-    torch.set_num_threads(threads)
     assert torch.equal(c.env.reset()["desired_goal"], again.env.reset()["desired_goal"])
     for obj in (c, again):
         obj.collector.shutdown()
@@ -155,11 +145,7 @@ def test_build_plumbing(tmp_path):
 
 def test_main_plumbing(tmp_path):
     cfg = custom_config(tmp_path)
-    threads = torch.get_num_threads()
-    try:
-        summary = main(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    summary = main(cfg)
     assert summary["epochs"] == 2 and summary["env_steps"] == 2 * 2 * 3 * 2 * 50
     assert summary["updates"] == 2 * 2 * 3
     assert summary["history"][-1]["eval/episodes"] == 3
@@ -182,14 +168,10 @@ def test_main_plumbing(tmp_path):
     assert len(local) == 2  # every epoch's metrics are also kept locally
     # target_success stops after the first epoch that reaches it
     stop = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, target_success=0.0))
-    try:
-        assert main(stop)["epochs"] == 1
-    finally:
-        torch.set_num_threads(threads)
+    assert main(stop)["epochs"] == 1
     # parallel=True builds a ParallelEnv
     par = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, parallel=True, num_envs=2))
     c = build(par)
-    torch.set_num_threads(threads)
     try:
         assert isinstance(c.env, ParallelEnv) and c.env.batch_size == torch.Size([2])
     finally:
@@ -218,38 +200,30 @@ def test_ddpg_her_learns_fetch_reach(tmp_path):
     cfg.log = dataclasses.replace(
         cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path), progress=False
     )
-    threads = torch.get_num_threads()
-    try:
-        summary = main(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    summary = main(cfg)
     assert summary["best_success"] >= 0.9, summary["history"][-1]
 
 
 def test_resume_continues_the_same_run(tmp_path):
     cfg = custom_config(tmp_path)
     cfg.train = dataclasses.replace(cfg.train, epochs=2, state_every=1)
-    threads = torch.get_num_threads()
-    try:
-        first = main(cfg)
-        buffered = first["env_steps"]
-        resumed_cfg = dataclasses.replace(
-            cfg, train=dataclasses.replace(cfg.train, epochs=3), log=dataclasses.replace(cfg.log, resume=first["run_id"])
-        )
-        second = main(resumed_cfg)
-        assert second["run_id"] == first["run_id"]
-        assert second["epochs"] == 1 and second["history"][0]["train/epoch"] == 3
-        assert second["env_steps"] == buffered * 3 // 2 and second["updates"] == first["updates"] * 3 // 2
-        mlflow.set_tracking_uri(cfg.log.tracking_uri)
-        history = mlflow.MlflowClient().get_metric_history(first["run_id"], "eval/success_rate")
-        assert [m.step for m in history] == [buffered // 2, buffered, buffered * 3 // 2]
-        # a resumed run refuses other options, and a finished one asks for more epochs
-        with pytest.raises(ValueError, match="agent.gamma: saved 0.9, given 0.5"):
-            main(dataclasses.replace(resumed_cfg, agent=dataclasses.replace(cfg.agent, gamma=0.5)))
-        with pytest.raises(ValueError, match="larger than 3"):
-            main(resumed_cfg)
-    finally:
-        torch.set_num_threads(threads)
+    first = main(cfg)
+    buffered = first["env_steps"]
+    resumed_cfg = dataclasses.replace(
+        cfg, train=dataclasses.replace(cfg.train, epochs=3), log=dataclasses.replace(cfg.log, resume=first["run_id"])
+    )
+    second = main(resumed_cfg)
+    assert second["run_id"] == first["run_id"]
+    assert second["epochs"] == 1 and second["history"][0]["train/epoch"] == 3
+    assert second["env_steps"] == buffered * 3 // 2 and second["updates"] == first["updates"] * 3 // 2
+    mlflow.set_tracking_uri(cfg.log.tracking_uri)
+    history = mlflow.MlflowClient().get_metric_history(first["run_id"], "eval/success_rate")
+    assert [m.step for m in history] == [buffered // 2, buffered, buffered * 3 // 2]
+    # a resumed run refuses other options, and a finished one asks for more epochs
+    with pytest.raises(ValueError, match="agent.gamma: saved 0.9, given 0.5"):
+        main(dataclasses.replace(resumed_cfg, agent=dataclasses.replace(cfg.agent, gamma=0.5)))
+    with pytest.raises(ValueError, match="larger than 3"):
+        main(resumed_cfg)
 
 
 def test_resume_restores_buffer_and_networks(tmp_path):
@@ -257,12 +231,8 @@ def test_resume_restores_buffer_and_networks(tmp_path):
 
     cfg = custom_config(tmp_path)
     cfg.train = dataclasses.replace(cfg.train, epochs=1, state_every=1)
-    threads = torch.get_num_threads()
-    try:
-        summary = main(cfg)
-        c = build(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    summary = main(cfg)
+    c = build(cfg)
     extra = load_training_state(tmp_path / "ckpt" / summary["run_id"], loss=c.loss, optim=c.optim, buffer=c.buffer)
     assert extra["epoch"] == 1 and len(c.buffer) == summary["env_steps"]
     assert int(c.loss.actor.obs_norm.count) == summary["env_steps"]
@@ -304,13 +274,9 @@ def test_unreachable_tracking_server_does_not_stop_training(tmp_path):
     cfg = custom_config(tmp_path)
     cfg.train = dataclasses.replace(cfg.train, epochs=1)
     cfg.log = dataclasses.replace(cfg.log, tracking_uri=f"http://127.0.0.1:{port}")
-    threads = torch.get_num_threads()
-    try:
-        with w.catch_warnings(record=True) as caught:
-            w.simplefilter("always")
-            summary = main(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    with w.catch_warnings(record=True) as caught:
+        w.simplefilter("always")
+        summary = main(cfg)
     assert not summary["tracking_online"] and summary["epochs"] == 1
     messages = [str(x.message) for x in caught if issubclass(x.category, RuntimeWarning)]
     assert any(f"127.0.0.1:{port} failed while starting the run" in m for m in messages)
@@ -354,17 +320,12 @@ def test_kill_and_resume_loses_nothing(tmp_path):
     saved_epoch = torch.load(saved, weights_only=True)["extra"]["epoch"]
     total = saved_epoch + 2
     resumed = cli(args[3:] + ["--log.resume", run_id, "--train.epochs", str(total)])
-    threads = torch.get_num_threads()
-    try:
-        summary = main(resumed)
-    finally:
-        torch.set_num_threads(threads)
+    summary = main(resumed)
     assert summary["run_id"] == run_id and summary["env_steps"] == total * per_epoch
     mlflow.set_tracking_uri(cfg.log.tracking_uri)
     steps = sorted(m.step for m in mlflow.MlflowClient().get_metric_history(run_id, "train/epoch"))
     assert steps == [per_epoch * (i + 1) for i in range(total)], steps  # no gaps, no duplicates
     c = build(resumed)
-    torch.set_num_threads(threads)
     from torchrl_demo.trainers import load_training_state
 
     load_training_state(tmp_path / "ckpt" / run_id, loss=c.loss, optim=c.optim, buffer=c.buffer)
@@ -399,11 +360,7 @@ def test_mlflow_server_serves_the_run_with_video_and_curve(tmp_path, monkeypatch
     cfg = custom_config(tmp_path)
     cfg.train = dataclasses.replace(cfg.train, epochs=1)
     cfg.log = dataclasses.replace(cfg.log, video_every=1)
-    threads = torch.get_num_threads()
-    try:
-        summary = main(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    summary = main(cfg)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -456,13 +413,9 @@ def test_tracking_store_failing_mid_run_does_not_stop_training(tmp_path, monkeyp
         raise ConnectionError("server went away")
 
     monkeypatch.setattr(mlflow, "log_metrics", gone)  # the run started; then every metric write fails
-    threads = torch.get_num_threads()
-    try:
-        with w.catch_warnings(record=True) as caught:
-            w.simplefilter("always")
-            summary = main(cfg)
-    finally:
-        torch.set_num_threads(threads)
+    with w.catch_warnings(record=True) as caught:
+        w.simplefilter("always")
+        summary = main(cfg)
     assert summary["epochs"] == 2 and summary["tracking_online"]
     messages = [str(x.message) for x in caught if issubclass(x.category, RuntimeWarning)]
     assert sum("failed while logging metrics (ConnectionError: server went away)" in m for m in messages) == 1
