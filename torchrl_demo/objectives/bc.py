@@ -1,10 +1,26 @@
-"""Behaviour cloning on demonstrations, with the Q-filter of Nair et al. (2018)."""
+"""Behaviour cloning on demonstrations, with the Q-filter of Nair et al. (2018).
+
+The math lives in three pure functions (:func:`q_filter`, :func:`bc_loss`, :func:`q_filtered_bc`);
+:class:`QFilteredBCLoss` wraps them as a TorchRL ``LossModule`` that composes with TorchRL's
+``DDPGLoss`` / ``TD3Loss`` (same actor and value networks), and
+:class:`~torchrl_demo.objectives.GoalDDPGLoss` calls :func:`q_filtered_bc` on the values it has
+already computed.
+"""
 
 from __future__ import annotations
 
-import torch
+from dataclasses import dataclass
+from typing import Literal
 
-__all__ = ["q_filter", "bc_loss"]
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+__all__ = ["q_filter", "bc_loss", "q_filtered_bc", "QFilteredBCLoss"]
+
+Reduction = Literal["sum", "mean"]
 
 
 def q_filter(q_demo_action: torch.Tensor, q_policy_action: torch.Tensor) -> torch.Tensor:
@@ -30,3 +46,191 @@ def bc_loss(policy_action: torch.Tensor, demo_action: torch.Tensor, mask: torch.
     if mask is not None:
         per_row = per_row * mask.to(per_row.dtype)
     return per_row.sum()
+
+
+def q_filtered_bc(
+    policy_action: torch.Tensor,
+    demo_action: torch.Tensor,
+    q_demo_action: torch.Tensor | None,
+    q_policy_action: torch.Tensor | None,
+    *,
+    lambda_bc: float | None = None,
+    use_q_filter: bool = True,
+    reduction: Reduction = "sum",
+) -> dict[str, torch.Tensor]:
+    """The weighted BC term on demo rows only, and its detached diagnostics.
+
+    ``loss_bc = lambda_bc * sum_i ||pi(s_i) - a_i||^2 * 1[Q(s_i, a_i) > Q(s_i, pi(s_i))]``
+    (``reduction="sum"``, the paper and baselines; ``lambda_bc=None`` means ``1 / N_D``, the
+    number of demo rows given) or ``lambda_bc * mean`` of the same over the accepted rows
+    (``reduction="mean"``; 0 when none is accepted). The mask has no gradient.
+
+    Returns ``loss_bc`` (with gradient to ``policy_action`` only) and, detached, ``bc_accept``
+    (fraction of demo rows the filter accepts; 1 without filter), ``bc_error`` (mean squared
+    action error over all demo rows) and ``q_demo_minus_pi`` (mean ``Q(s, a) - Q(s, pi(s))``;
+    only with Q values).
+    """
+    if reduction not in ("sum", "mean"):
+        raise ValueError(f"q_filtered_bc: reduction must be 'sum' or 'mean', got {reduction!r}.")
+    if lambda_bc is not None and lambda_bc < 0:
+        raise ValueError(f"q_filtered_bc: lambda_bc must be >= 0, got {lambda_bc!r}.")
+    n = policy_action.shape[0]
+    if use_q_filter:
+        if q_demo_action is None or q_policy_action is None:
+            raise ValueError("q_filtered_bc: the Q-filter needs Q(s, a_demo) and Q(s, pi(s)).")
+        keep = q_filter(q_demo_action, q_policy_action)
+    else:
+        keep = torch.ones(n, dtype=torch.bool, device=policy_action.device)
+    total = bc_loss(policy_action, demo_action, keep)
+    weight = (1.0 / max(n, 1)) if lambda_bc is None else float(lambda_bc)
+    if reduction == "mean":
+        total = total / keep.sum().clamp_min(1)
+    zero = policy_action.new_zeros(())
+    with torch.no_grad():
+        error = (policy_action - demo_action).pow(2).reshape(n, -1).sum(-1)
+        out = {
+            "bc_accept": keep.float().mean() if n else zero,
+            "bc_error": error.mean() if n else zero,
+        }
+        if q_demo_action is not None and q_policy_action is not None:
+            out["q_demo_minus_pi"] = (q_demo_action - q_policy_action).mean() if n else zero
+    return {"loss_bc": weight * total, **out}
+
+
+class QFilteredBCLoss(LossModule):
+    """Q-filtered behaviour cloning on the demo rows of a batch, as a TorchRL ``LossModule``.
+
+    It reads the same ``actor_network`` and ``value_network`` as TorchRL's ``DDPGLoss`` or
+    ``TD3Loss`` (TensorDictModules writing ``action`` and ``state_action_value``), so the
+    paper's actor objective ``lambda_rl * J_RL + lambda_bc * L_BC`` is::
+
+        ddpg = DDPGLoss(actor, critic)              # or TD3Loss(actor, critic, action_spec=...)
+        bc = QFilteredBCLoss.from_loss_module(ddpg)  # lambda_bc = 1/N_D by default
+        out_rl, out_bc = ddpg(batch), bc(batch)
+        (lambda_rl * out_rl["loss_actor"] + out_rl["loss_value"] + out_bc["loss_bc"]).backward()
+
+    Only rows with ``is_demo`` enter; the demo rows stay in the batch for the critic loss. The
+    filter compares ``Q(s, a_demo)`` and ``Q(s, pi(s))`` from the *current* critic, strictly,
+    without gradient; the critic's weights are detached, so ``loss_bc`` moves the actor only.
+
+    TorchRL's ``TD3Loss`` keeps its twin critics' weights in ``qvalue_network_params`` (new
+    tensors, not the module's): build the BC loss with :meth:`from_loss_module` (or pass
+    ``value_params``) so that the filter asks the critics being trained; a row's Q is then the
+    minimum over the critics (``q_reduce="first"``: the first, as TD3's actor loss uses).
+    ``DDPGLoss`` shares the module's weights, so both ways are the same there.
+
+    Args:
+        actor_network: module writing ``action`` from the observation entries.
+        value_network: module writing ``state_action_value`` from observation entries and ``action``.
+
+    Keyword Args:
+        lambda_bc: weight of the BC sum; None (default) means 1 / (demo rows in the batch), the paper's 1/N_D.
+        q_filter: apply the Q-filter (False: plain BC on every demo row).
+        reduction: "sum" (paper/baselines) or "mean" over the accepted rows.
+        q_reduce: how Q values of stacked critics are reduced: "min" or "first".
+        value_params: the critic weights to evaluate ``value_network`` with (e.g. a TorchRL loss's
+            ``qvalue_network_params``, stacked over critics); None: the module's own.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read and written by the loss.
+
+        Attributes:
+            action: the demonstrated action (input) and the actor's output key.
+            state_action_value: the value network's output.
+            is_demo: bool mask of the demonstration rows.
+        """
+
+        action: NestedKey = "action"
+        state_action_value: NestedKey = "state_action_value"
+        is_demo: NestedKey = "is_demo"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        value_network: TensorDictModule,
+        *,
+        lambda_bc: float | None = None,
+        q_filter: bool = True,
+        reduction: Reduction = "sum",
+        q_reduce: Literal["min", "first"] = "min",
+        value_params: TensorDictBase | None = None,
+    ):
+        super().__init__()
+        if lambda_bc is not None and lambda_bc < 0:
+            raise ValueError(f"QFilteredBCLoss: lambda_bc must be >= 0 or None, got {lambda_bc!r}.")
+        if reduction not in ("sum", "mean"):
+            raise ValueError(f"QFilteredBCLoss: reduction must be 'sum' or 'mean', got {reduction!r}.")
+        if q_reduce not in ("min", "first"):
+            raise ValueError(f"QFilteredBCLoss: q_reduce must be 'min' or 'first', got {q_reduce!r}.")
+        self._set_deprecated_ctor_keys()
+        self.actor_network = actor_network
+        self.value_network = value_network
+        self.lambda_bc, self.use_q_filter, self.reduction, self.q_reduce = lambda_bc, bool(q_filter), reduction, q_reduce
+        # not registered: these weights belong to (and are optimised through) the RL loss
+        self.__dict__["value_params"] = value_params
+
+    @classmethod
+    def from_loss_module(cls, loss: LossModule, **kwargs) -> "QFilteredBCLoss":
+        """The BC loss on the actor and critic(s) of a TorchRL ``DDPGLoss`` or ``TD3Loss``.
+
+        (Not ``from_loss``: TorchRL's ``LossModule`` metaclass wraps every public method whose
+        name ends in "loss" as a forward.)"""
+        if hasattr(loss, "qvalue_network_params"):
+            return cls(loss.actor_network, loss.qvalue_network, value_params=loss.qvalue_network_params, **kwargs)
+        if hasattr(loss, "value_network_params"):
+            return cls(loss.actor_network, loss.value_network, value_params=loss.value_network_params, **kwargs)
+        raise TypeError(
+            f"QFilteredBCLoss.from_loss_module: {type(loss).__name__} has neither value_network_params (DDPGLoss) nor "
+            "qvalue_network_params (TD3Loss); build QFilteredBCLoss(actor_network, value_network) directly."
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list:
+        """Entries :meth:`forward` reads."""
+        keys = list(self.actor_network.in_keys) + [self.tensor_keys.action, self.tensor_keys.is_demo]
+        if self.use_q_filter:
+            keys += [k for k in self.value_network.in_keys if k != self.tensor_keys.action]
+        return list(dict.fromkeys(keys))
+
+    def _q(self, td: TensorDictBase) -> torch.Tensor:
+        """``Q(s, a)`` ``[B, 1]`` with the critic weights detached (reduced over stacked critics)."""
+        params = self.value_params if self.value_params is not None else TensorDict.from_module(self.value_network)
+        params = params.detach()
+        stacked = [params[i] for i in range(params.batch_size[0])] if params.batch_dims else [params]
+        values = []
+        for p in stacked[: 1 if self.q_reduce == "first" else None]:
+            with p.to_module(self.value_network):
+                value = self.value_network(td.copy()).get(self.tensor_keys.state_action_value)
+            values.append(value.reshape(value.shape[0], -1))
+        return torch.stack(values).min(0).values
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        demo = td.get(k.is_demo, None)
+        if demo is None:
+            raise KeyError(
+                f"QFilteredBCLoss: the batch has no demo mask {k.is_demo!r} "
+                "(torchrl_demo.data.demos.sample_mixed writes it)."
+            )
+        demo_rows = td[demo.reshape(-1).bool()]
+        demo_action = demo_rows.get(k.action)
+        pi = self.actor_network(demo_rows.select(*self.actor_network.in_keys).copy()).get(k.action)
+        q_demo = q_pi = None
+        if self.use_q_filter:
+            with torch.no_grad():
+                q_demo = self._q(demo_rows)
+            q_pi = self._q(demo_rows.copy().set(k.action, pi))
+        out = q_filtered_bc(
+            pi, demo_action, q_demo, q_pi, lambda_bc=self.lambda_bc, use_q_filter=self.use_q_filter,
+            reduction=self.reduction,
+        )
+        out["demo_rows"] = torch.tensor(float(demo_rows.shape[0]))
+        return TensorDict(out, batch_size=[])

@@ -11,7 +11,7 @@ from torch.func import functional_call
 from torchrl.objectives import LossModule
 
 from torchrl_demo.modules.networks import GoalActor, GoalCritic
-from torchrl_demo.objectives.bc import bc_loss, q_filter
+from torchrl_demo.objectives.bc import Reduction, q_filtered_bc
 
 __all__ = ["GoalDDPGLoss"]
 
@@ -28,12 +28,13 @@ class GoalDDPGLoss(LossModule):
     critic's weights detached (the actor loss never moves the critic). Both terms can be summed
     and back-propagated at once.
 
-    With demonstrations (Nair et al. 2018; baselines' ``bc_loss``/``q_filter``), rows flagged by
-    ``is_demo`` also enter ``loss_actor`` through a behaviour-cloning term:
-    ``loss_actor = lambda_rl * (-mean Q(s, pi) + action_l2 * mean (pi/max_u)^2)
-    + lambda_bc * sum_demo ||pi(s) - a||^2 * 1[Q(s, a) > Q(s, pi(s))]`` (the indicator only with
-    ``q_filter=True``). The paper: ``lambda_rl = 1e-3``, ``lambda_bc = 1 / N_D``. The critic loss
-    stays the MSE over all rows, demos included.
+    With demonstrations (Nair et al. 2018; baselines' ``bc_loss``/``q_filter``), ``loss_actor`` is
+    weighted by ``lambda_rl`` and rows flagged by ``is_demo`` add a behaviour-cloning term
+    ``loss_bc = lambda_bc * sum_demo ||pi(s) - a||^2 * 1[Q(s, a) > Q(s, pi(s))]`` (the indicator
+    only with ``q_filter=True``; :func:`~torchrl_demo.objectives.q_filtered_bc`, the same function
+    :class:`~torchrl_demo.objectives.QFilteredBCLoss` uses). The paper: ``lambda_rl = 1e-3``,
+    ``lambda_bc = 1 / N_D``. The critic loss stays the MSE over all rows, demos included. As in
+    TorchRL, the quantity to back-propagate is the sum of the ``loss_*`` entries.
 
     Targets are explicit copies of the networks (sharing the normalisers); update them with
     :meth:`update_targets` (``polyak = 0.95`` is baselines', i.e. TorchRL's ``tau = 0.05``).
@@ -50,6 +51,7 @@ class GoalDDPGLoss(LossModule):
         lambda_rl: weight of the RL part of the actor loss (paper: 1e-3 with demos, 1 without).
         lambda_bc: weight of the behaviour-cloning sum over demo rows (paper: 1/N_D); 0 disables it.
         q_filter: clone only demo rows where ``Q(s, a) > Q(s, pi(s))``.
+        bc_reduction: "sum" over the accepted demo rows (paper) or "mean" over them.
     """
 
     @dataclass
@@ -87,6 +89,7 @@ class GoalDDPGLoss(LossModule):
         lambda_rl: float = 1.0,
         lambda_bc: float = 0.0,
         q_filter: bool = True,
+        bc_reduction: Reduction = "sum",
     ):
         super().__init__()
         if not 0.0 < gamma < 1.0:
@@ -104,9 +107,14 @@ class GoalDDPGLoss(LossModule):
         if not 0.0 <= polyak <= 1.0:
             raise ValueError(f"GoalDDPGLoss: polyak must be in [0, 1], got {polyak!r}.")
         self.polyak = float(polyak)
-        if lambda_rl < 0 or lambda_bc < 0:
-            raise ValueError(f"GoalDDPGLoss: lambda_rl and lambda_bc must be >= 0, got {lambda_rl!r}, {lambda_bc!r}.")
+        if lambda_rl < 0 or lambda_bc < 0 or lambda_rl == lambda_bc == 0:
+            raise ValueError(
+                f"GoalDDPGLoss: lambda_rl and lambda_bc must be >= 0 and not both 0, got {lambda_rl!r}, {lambda_bc!r}."
+            )
         self.lambda_rl, self.lambda_bc, self.q_filter = float(lambda_rl), float(lambda_bc), bool(q_filter)
+        if bc_reduction not in ("sum", "mean"):
+            raise ValueError(f"GoalDDPGLoss: bc_reduction must be 'sum' or 'mean', got {bc_reduction!r}.")
+        self.bc_reduction = bc_reduction
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -147,35 +155,47 @@ class GoalDDPGLoss(LossModule):
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
+        if not self.uses_critic:  # plain behaviour cloning: no critic to train or to ask
+            pi = self.actor(td.get(k.observation), td.get(k.desired_goal))
+            out = self._bc_terms(td, pi, None, None)
+            return TensorDict(out, batch_size=[])
         target = self.value_target(td)
         q = self.critic(td.get(k.observation), td.get(k.desired_goal), td.get(k.action))
         loss_value = (target - q).pow(2).mean()
         pi, q_pi = self.actor_terms(td)
         scaled = (pi - self.actor.scale.center) / self.actor.scale.half_range
-        loss_actor = self.lambda_rl * (-q_pi.mean() + self.action_l2 * scaled.pow(2).mean())
         out = {
             "loss_value": loss_value,
+            "loss_actor": self.lambda_rl * (-q_pi.mean() + self.action_l2 * scaled.pow(2).mean()),
             "q_value": q.detach().mean(),
             "q_pi": q_pi.detach().mean(),
             "target_value": target.mean(),
         }
         if self.lambda_bc > 0:
-            demo = td.get(k.is_demo, None)
-            if demo is None:
-                raise KeyError(
-                    f"GoalDDPGLoss: lambda_bc={self.lambda_bc} needs the demo mask {k.is_demo!r} in the batch "
-                    "(torchrl_demo.data.demos.sample_mixed writes it)."
-                )
-            demo = demo.reshape(-1).bool()
-            action = td.get(k.action)
-            keep = q_filter(q[demo], q_pi[demo]) if self.q_filter else torch.ones(int(demo.sum()), dtype=torch.bool)
-            loss_bc = bc_loss(pi[demo], action[demo], keep)
-            loss_actor = loss_actor + self.lambda_bc * loss_bc
-            out["loss_bc"] = loss_bc.detach()
-            out["demo_rows"] = demo.sum().to(torch.float32)
-            out["q_filter_pass"] = keep.float().mean() if keep.numel() else torch.zeros(())
-        out["loss_actor"] = loss_actor
+            out.update(self._bc_terms(td, pi, q.detach(), q_pi.detach()))
         return TensorDict(out, batch_size=[])
+
+    @property
+    def uses_critic(self) -> bool:
+        """False only for plain BC (``lambda_rl == 0`` without Q-filter): then :meth:`forward`
+        returns ``loss_bc`` alone and the critic is neither trained nor evaluated."""
+        return self.lambda_rl > 0 or (self.lambda_bc > 0 and self.q_filter)
+
+    def _bc_terms(self, td, pi, q, q_pi) -> dict:
+        k = self.tensor_keys
+        demo = td.get(k.is_demo, None)
+        if demo is None:
+            raise KeyError(
+                f"GoalDDPGLoss: lambda_bc={self.lambda_bc} needs the demo mask {k.is_demo!r} in the batch "
+                "(torchrl_demo.data.demos.sample_mixed writes it)."
+            )
+        demo = demo.reshape(-1).bool()
+        out = q_filtered_bc(
+            pi[demo], td.get(k.action)[demo], None if q is None else q[demo], None if q_pi is None else q_pi[demo],
+            lambda_bc=self.lambda_bc, use_q_filter=self.q_filter, reduction=self.bc_reduction,
+        )
+        out["demo_rows"] = demo.sum().to(torch.float32)
+        return out
 
     @torch.no_grad()
     def update_targets(self, polyak: float | None = None) -> None:

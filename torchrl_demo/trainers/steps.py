@@ -24,6 +24,7 @@ __all__ = [
     "DDPGOptimizers",
     "evaluate",
     "final_step_success",
+    "load_actor",
     "load_checkpoint",
     "load_training_state",
     "render_episode",
@@ -120,7 +121,7 @@ def update(
         out = loss(batch)
         optim.actor.zero_grad(set_to_none=True)
         optim.critic.zero_grad(set_to_none=True)
-        (out["loss_actor"] + out["loss_value"]).backward()
+        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optim.actor.step()
         optim.critic.step()
         for key, value in out.items():
@@ -208,11 +209,35 @@ def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimize
     return state["extra"]
 
 
+def load_actor(path: str | Path, *, loss: GoalDDPGLoss) -> dict[str, Any]:
+    """Initialises the actor (weights, normalisers) and its target from the actor of the
+    checkpoint at ``path`` (e.g. a ``bc`` run's ``best.pt``); the critic is left as it is.
+    Returns the checkpoint's ``extra``."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"load_actor: no checkpoint at {path}.")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+        weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
+    except Exception as err:
+        raise ValueError(f"load_actor: {path} is not a readable torchrl-demo checkpoint ({type(err).__name__}: {err}).") from None
+    if not weights:
+        raise ValueError(f"load_actor: {path} holds no actor weights (no 'actor.*' entries under 'loss').")
+    try:
+        loss.actor.load_state_dict(weights)
+    except RuntimeError as err:
+        raise ValueError(f"load_actor: the actor in {path} does not match this actor (hidden sizes, task?): {err}") from None
+    loss.target_actor.net.load_state_dict(loss.actor.net.state_dict())
+    return state.get("extra", {})
+
+
 def save_training_state(
-    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer, extra: dict[str, Any]
+    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer | None,
+    extra: dict[str, Any],
 ) -> Path:
     """Everything needed to resume: checkpoint (networks, optimisers, ``extra``, torch RNG) and the
-    replay buffer (storage, HER layout, writer cursor), in ``directory/state``.
+    replay buffer (storage, HER layout, writer cursor; None for offline runs, which have none), in
+    ``directory/state``.
 
     Written to ``state.tmp`` first and swapped in by renames, so a run killed at any point leaves
     either the previous or the new state complete (:func:`load_training_state` falls back to
@@ -224,7 +249,8 @@ def save_training_state(
     tmp, cur, old = directory / "state.tmp", directory / "state", directory / "state.old"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    buffer.dumps(tmp / "buffer")
+    if buffer is not None:
+        buffer.dumps(tmp / "buffer")
     save_checkpoint(tmp / "checkpoint.pt", loss=loss, optim=optim, extra={**extra, "torch_rng": torch.get_rng_state()})
     shutil.rmtree(old, ignore_errors=True)
     if cur.exists():
@@ -235,13 +261,13 @@ def save_training_state(
 
 
 def load_training_state(
-    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer
+    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer | None
 ) -> dict[str, Any]:
     """Restores what :func:`save_training_state` wrote; returns its ``extra``."""
     directory = Path(directory)
     for name in ("state", "state.old"):
         state = directory / name
-        if (state / "checkpoint.pt").exists() and (state / "buffer").exists():
+        if (state / "checkpoint.pt").exists() and (buffer is None or (state / "buffer").exists()):
             break
     else:
         raise FileNotFoundError(
@@ -249,6 +275,7 @@ def load_training_state(
             "checkpoint.pt and buffer/, written by save_training_state)."
         )
     extra = load_checkpoint(state / "checkpoint.pt", loss=loss, optim=optim)
-    buffer.loads(state / "buffer")
+    if buffer is not None:
+        buffer.loads(state / "buffer")
     torch.set_rng_state(extra.pop("torch_rng"))
     return extra
