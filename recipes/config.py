@@ -55,6 +55,11 @@ class AgentConfig:
     """Weight of the behaviour-cloning sum over demo rows (the paper: 1/N_D); 0: no BC loss."""
     q_filter: bool = True
     """Clone a demo action only where the critic rates it above the actor's (the Q-filter)."""
+    bc_reduction: Literal["sum", "mean"] = "sum"
+    """BC term: lambda_bc * sum over accepted demo rows (the paper), or lambda_bc * their mean."""
+    init_actor: str | None = None
+    """Checkpoint whose actor (weights and normalisers) starts this run, e.g. a bc run's
+    runs/<run_id>/best.pt (the paper's "BC+HER"); None: random initialisation."""
 
 
 @dataclass
@@ -73,6 +78,9 @@ class DemoConfig:
     """Demo set directory (format: demos/README.md; make one with `python -m demos.collect`); None: no demos."""
     batch_size: int = 128
     """Demo rows added to every batch (N_D), relabelled by their own HER sampler."""
+    collect_missing: bool = False
+    """If `path` does not exist, make it first: 100 episodes of the default scripted demonstrator, seed 0
+    (python -m demos.collect --task TASK --episodes 100 --out PATH)."""
 
 
 @dataclass
@@ -91,6 +99,9 @@ class TrainConfig:
     """Replay buffer capacity in transitions."""
     target_success: float | None = None
     """Stop after the first epoch whose eval/success_rate reaches this value (None: run all epochs)."""
+    collect: bool = True
+    """Interact with the env. False: learn offline from the demo set only (the bc method): no env
+    steps, and metrics are logged against the update count instead of env steps."""
     seed: int = 0
     """Seed of torch and of the envs."""
     threads: int | None = None
@@ -117,7 +128,7 @@ class LogConfig:
     run_name: str | None = None
     """MLflow run name; default: '<method>-<task>-s<seed>'."""
     method: str = "her"
-    """Method tag logged with the run (her = DDPG+HER without demonstrations)."""
+    """Method tag logged with the run: her, ours, bc, bc_her, no_bc, no_qfilter, no_her (docs/guide.md)."""
     group: str | None = None
     """Group tag shared by the runs of one sweep (e.g. the seeds of a comparison); `report --group` selects it."""
     out_dir: str = "runs"

@@ -23,13 +23,15 @@ def curve(client: mlflow.MlflowClient, run_id: str, key: str) -> tuple[list[int]
     return [m.step for m in history], [m.value for m in history]
 
 
-def plot_curves(series: dict[str, tuple[list[int], list[float]]], out: str | Path, title: str) -> Path:
+def plot_curves(
+    series: dict[str, tuple[list[int], list[float]]], out: str | Path, title: str, xlabel: str = "env steps"
+) -> Path:
     """Success-rate curves ``{label: (env_steps, values)}`` as a PNG; dotted for ``train/`` series."""
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, (steps, values) in series.items():
         ax.plot(steps, values, ":" if "train/" in label else "-", label=label)
     ax.axhline(0.9, color="grey", lw=0.5)
-    ax.set_xlabel("env steps")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)

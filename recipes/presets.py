@@ -1,10 +1,15 @@
-"""Presets per task: baselines' single-worker defaults and the paper's hyperparameters."""
+"""Presets: one per (task, method). The methods differ only by configuration (docs/guide.md).
+
+Paper names (Nair et al. 2018, Fig. 3 and 5): ``her`` = "HER", ``ours`` = "Ours", ``bc`` =
+"BC", ``bc-her`` = "BC+HER", ``no-bc`` = "No BC" (demo buffer only), ``no-qfilter`` = "No Q-Filter",
+``no-her`` = "No HER". The ``-paper`` presets use the paper's network and batch sizes.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
-from recipes.config import AgentConfig, Config, DemoConfig, EnvConfig, ExploreConfig, TrainConfig
+from recipes.config import AgentConfig, Config, EnvConfig, ExploreConfig, TrainConfig
 
 TASKS = {
     "reach": "FetchReach-v4",
@@ -14,15 +19,73 @@ TASKS = {
 }
 
 
-def baselines(task: str) -> Config:
-    """openai/baselines ``her`` defaults with one MPI worker: 3x256, batch 256, 2 episodes and
+def default_demo_path(task: str) -> str:
+    """Where ``demo.collect_missing`` puts a task's default demo set (100 scripted episodes, seed 0)."""
+    short = next(k for k, v in TASKS.items() if v == task)
+    return f"demos/data/{short.replace('-', '_')}_100"
+
+
+def _with(cfg: Config, **sections) -> Config:
+    """A copy of ``cfg`` with fields replaced, e.g. ``_with(cfg, agent={"lambda_bc": 0.0})``."""
+    return dataclasses.replace(
+        cfg, **{name: dataclasses.replace(getattr(cfg, name), **fields) for name, fields in sections.items()}
+    )
+
+
+def her(task: str) -> Config:
+    """DDPG+HER, openai/baselines ``her`` defaults with one MPI worker: 3x256, batch 256, 2 episodes and
     40 updates per cycle, 50 cycles per epoch, gaussian noise 0.2, random actions 0.3."""
     return Config(env=EnvConfig(task=task, num_envs=2))
 
 
+def ours(task: str, base: Config | None = None) -> Config:
+    """The paper's method: DDPG+HER, N_D=128 HER-relabelled demo rows in every batch (actor and critic
+    updates), actor loss 1e-3 * RL + (1/N_D) * Q-filtered BC. The demo set is made if missing."""
+    cfg = base or her(task)
+    return _with(
+        cfg,
+        demo={"path": default_demo_path(task), "batch_size": 128, "collect_missing": True},
+        agent={"lambda_rl": 1e-3, "lambda_bc": 1.0 / 128, "q_filter": True},
+        log={"method": "ours"},
+    )
+
+
+def no_bc(task: str) -> Config:
+    """Ablation "No BC": the demo rows are replayed (critic and actor) but there is no BC loss."""
+    return _with(ours(task), agent={"lambda_rl": 1.0, "lambda_bc": 0.0}, log={"method": "no_bc"})
+
+
+def no_qfilter(task: str) -> Config:
+    """Ablation "No Q-Filter": every demo row is cloned."""
+    return _with(ours(task), agent={"q_filter": False}, log={"method": "no_qfilter"})
+
+
+def no_her(task: str) -> Config:
+    """Ablation "No HER": ours without hindsight relabelling (neither agent nor demo rows)."""
+    return _with(ours(task), her={"k": 0.0}, log={"method": "no_her"})
+
+
+def bc(task: str) -> Config:
+    """"BC": supervised regression of the demo actions (mean squared error, original goals), offline:
+    no env steps; 20 epochs of 10 cycles of 40 updates on batches of 128 demo rows, evaluated per epoch."""
+    return _with(
+        ours(task),
+        her={"k": 0.0},
+        agent={"lambda_rl": 0.0, "lambda_bc": 1.0, "q_filter": False, "bc_reduction": "mean"},
+        train={"collect": False, "epochs": 20, "cycles": 10},
+        log={"method": "bc"},
+    )
+
+
+def bc_her(task: str) -> Config:
+    """"BC+HER": DDPG+HER whose actor starts from a bc run's policy; pass --agent.init-actor
+    runs/<bc_run_id>/best.pt."""
+    return _with(her(task), log={"method": "bc_her"})
+
+
 def paper(task: str) -> Config:
-    """Nair et al. (2018), Training Details: 4x256, batch N=1024, uniform +-10% noise, random
-    actions with p=0.1, L2 regularisation 5e-3, Adam 1e-3, gamma 0.98."""
+    """DDPG+HER with Nair et al. (2018)'s Training Details: 4x256, batch N=1024, uniform +-10% noise,
+    random actions with p=0.1, L2 regularisation 5e-3, Adam 1e-3, gamma 0.98."""
     return Config(
         env=EnvConfig(task=task, num_envs=2),
         agent=AgentConfig(hidden=(256, 256, 256, 256), weight_decay=5e-3),
@@ -31,19 +94,24 @@ def paper(task: str) -> Config:
     )
 
 
-def ours(task: str, demo_path: str) -> Config:
-    """The paper's method ("Ours"): its hyperparameters, N_D=128 demo rows per batch relabelled by
-    HER, actor loss 1e-3 * RL + (1/N_D) * Q-filtered BC."""
-    cfg = paper(task)
-    cfg.demo = DemoConfig(path=demo_path, batch_size=128)
-    cfg.agent = dataclasses.replace(cfg.agent, lambda_rl=1e-3, lambda_bc=1.0 / 128, q_filter=True)
-    cfg.log = dataclasses.replace(cfg.log, method="ours")
-    return cfg
+METHODS = {
+    "her": her,
+    "ours": ours,
+    "bc": bc,
+    "bc-her": bc_her,
+    "no-bc": no_bc,
+    "no-qfilter": no_qfilter,
+    "no-her": no_her,
+    "paper": paper,
+    "ours-paper": lambda task: ours(task, paper(task)),
+}
+_DOCS = {name: " ".join((fn.__doc__ or "").split(". ")[0].split()) for name, fn in METHODS.items()}
+_DOCS["ours-paper"] = "the paper's method with its hyperparameters (4x256, batch 1024 + 128 demo rows)"
 
 
 def reach_ci() -> Config:
     """A few-minute FetchReach run that must reach 90% success (used by the CI learning test)."""
-    cfg = baselines("FetchReach-v4")
+    cfg = her("FetchReach-v4")
     cfg.train = dataclasses.replace(cfg.train, epochs=10, cycles=10, target_success=0.9)
     return cfg
 
@@ -51,12 +119,7 @@ def reach_ci() -> Config:
 def presets() -> dict[str, tuple[str, Config]]:
     out: dict[str, tuple[str, Config]] = {}
     for short, task in TASKS.items():
-        out[f"{short}-baselines"] = (f"{task}, " + baselines.__doc__.split(":")[0].strip(), baselines(task))
-        out[f"{short}-paper"] = (f"{task}, Nair et al. (2018) hyperparameters", paper(task))
-        demo_path = f"demos/data/{short.replace('-', '_')}_100"
-        out[f"{short}-ours"] = (
-            f"{task}, the paper's method with the demo set in {demo_path} (make it with python -m demos.collect)",
-            ours(task, demo_path),
-        )
+        for name, make in METHODS.items():
+            out[f"{short}-{name}"] = (f"{task}: {_DOCS[name]}", make(task))
     out["reach-ci"] = ("FetchReach-v4, short run that stops at 90% eval success", reach_ci())
     return out

@@ -1,7 +1,7 @@
 """DDPG + HER on a Fetch task, tracked in MLflow.
 
-    python -m recipes.train push-baselines                      # FetchPush-v4, baselines' defaults
-    python -m recipes.train reach-baselines --train.epochs 5    # any field can be overridden
+    python -m recipes.train push-her                      # FetchPush-v4, baselines' defaults
+    python -m recipes.train reach-her --train.epochs 5    # any field can be overridden
     python -m recipes.train push-paper --help                   # every option, documented
 
 Reads top to bottom: build the env, networks, loss, buffer and collector from the config, then
@@ -39,6 +39,7 @@ from torchrl_demo.trainers import (
     DDPGOptimizers,
     evaluate,
     final_step_success,
+    load_actor,
     load_training_state,
     render_episode,
     save_checkpoint,
@@ -60,7 +61,7 @@ class Components:
     optim: DDPGOptimizers
     sampler: HERSampler
     buffer: TensorDictReplayBuffer
-    collector: Collector
+    collector: Collector | None
     demos: TensorDictReplayBuffer | None = None
     demo_metadata: dict | None = None
 
@@ -68,6 +69,13 @@ class Components:
 def build(cfg: Config) -> Components:
     """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
     _check_episode_length(cfg)
+    if cfg.demo.path is None and (cfg.agent.lambda_bc > 0 or not cfg.train.collect):
+        why = "agent.lambda_bc > 0" if cfg.agent.lambda_bc > 0 else "train.collect=False (offline BC)"
+        raise ValueError(f"{why} needs demonstrations: set --demo.path.")
+    if cfg.log.method == "bc_her" and cfg.agent.init_actor is None:
+        raise ValueError("method bc_her starts from a BC policy: pass --agent.init-actor runs/<bc_run_id>/best.pt.")
+    if cfg.demo.path is not None and cfg.demo.collect_missing and not Path(cfg.demo.path).exists():
+        _collect_default_demos(cfg.env.task, cfg.demo.path)
     torch.manual_seed(cfg.train.seed)
     if cfg.train.threads is not None:
         torch.set_num_threads(cfg.train.threads)
@@ -102,6 +110,7 @@ def build(cfg: Config) -> Components:
         lambda_rl=cfg.agent.lambda_rl,
         lambda_bc=cfg.agent.lambda_bc,
         q_filter=cfg.agent.q_filter,
+        bc_reduction=cfg.agent.bc_reduction,
     )
     optim = DDPGOptimizers.adam(
         loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay
@@ -111,13 +120,15 @@ def build(cfg: Config) -> Components:
         storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size
     )
     frames = cfg.env.num_envs * cfg.train.episodes_per_env * cfg.env.max_episode_steps
-    collector = Collector(
-        env,
-        explore_policy,
-        frames_per_batch=frames,
-        total_frames=frames * cfg.train.cycles * cfg.train.epochs,
-        auto_register_policy_transforms=False,
-    )
+    collector = None
+    if cfg.train.collect:
+        collector = Collector(
+            env,
+            explore_policy,
+            frames_per_batch=frames,
+            total_frames=frames * cfg.train.cycles * cfg.train.epochs,
+            auto_register_policy_transforms=False,
+        )
     demos = demo_metadata = None
     if cfg.demo.path is not None:
         episodes, demo_metadata = load_demo_set(cfg.demo.path, task=cfg.env.task, env=env)
@@ -126,9 +137,21 @@ def build(cfg: Config) -> Components:
         )
         # demos feed the normaliser too, as in baselines
         update_normalizers(actor, demos.sampler, episodes.reshape(-1))
-    elif cfg.agent.lambda_bc > 0:
-        raise ValueError("agent.lambda_bc > 0 needs demonstrations: set --demo.path.")
+    if cfg.agent.init_actor is not None:  # after the demos: the loaded normalisers win
+        load_actor(cfg.agent.init_actor, loss=loss)
     return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos, demo_metadata)
+
+
+def _collect_default_demos(task: str, path: str) -> None:
+    from demos.collect import main as collect_demos
+
+    print(f"{path} does not exist: collecting the default demo set (100 scripted {task} episodes, seed 0)")
+    collect_demos(["--task", task, "--episodes", "100", "--seed", "0", "--out", path])
+
+
+def _step(cfg: Config, env_steps: int, updates: int) -> int:
+    """The MLflow step of an epoch's metrics: env steps, or updates for offline (bc) runs."""
+    return env_steps if cfg.train.collect else updates
 
 
 def _extra(cfg: Config, epoch: int, env_steps: int, updates: int, best: float) -> dict:
@@ -165,7 +188,9 @@ def main(cfg: Config) -> dict:
     best = -1.0
     pending_metrics = None
     if cfg.log.resume:
-        extra = load_training_state(Path(cfg.log.out_dir) / cfg.log.resume, loss=c.loss, optim=c.optim, buffer=c.buffer)
+        extra = load_training_state(
+            Path(cfg.log.out_dir) / cfg.log.resume, loss=c.loss, optim=c.optim, buffer=c.buffer if cfg.train.collect else None
+        )
         _check_resumable(extra["config"], flatten(cfg))
         start_epoch, env_steps, updates, best = extra["epoch"], extra["env_steps"], extra["updates"], extra["best"]
         pending_metrics = extra.get("metrics")
@@ -174,9 +199,9 @@ def main(cfg: Config) -> dict:
                 f"--log.resume {cfg.log.resume}: the run already did {start_epoch} epochs; pass --train.epochs "
                 f"larger than {start_epoch} to continue it."
             )
-        # fresh episodes, not a replay of the first epoch's goals
-        c.env.set_seed(cfg.train.seed + 1000 * start_epoch)
-        c.collector.reset()
+        if c.collector is not None:  # fresh episodes, not a replay of the first epoch's goals
+            c.env.set_seed(cfg.train.seed + 1000 * start_epoch)
+            c.collector.reset()
     tracker = Tracker(
         uri=uri,
         experiment=cfg.log.experiment or cfg.env.task,
@@ -195,49 +220,55 @@ def main(cfg: Config) -> dict:
         tracker.log_params(flatten(cfg))
         if c.demo_metadata is not None:
             tracker.log_artifact(Path(cfg.demo.path) / "metadata.json", "demos")
-    elif pending_metrics is not None and env_steps not in tracker.logged_steps("train/epoch"):
+    elif pending_metrics is not None and _step(cfg, env_steps, updates) not in tracker.logged_steps("train/epoch"):
         # killed after saving its state but before logging that epoch: log it now, exactly once
-        tracker.log_metrics(pending_metrics, step=env_steps)
+        tracker.log_metrics(pending_metrics, step=_step(cfg, env_steps, updates))
     run_dir = tracker.run_dir
     ckpt = run_dir / "checkpoint.pt"
     video_env = FetchEnv(cfg.env.task, render_mode="rgb_array") if cfg.log.video_every else None
     start = time.perf_counter()
-    steps_at_start = env_steps
+    steps_at_start, updates_at_start = env_steps, updates
     bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
-    batches = iter(c.collector)
+    batches = iter(c.collector) if c.collector is not None else None
+    # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
+    learn_from, agent_rows, demo_rows = (
+        (c.buffer, cfg.train.batch_size, c.demos) if batches is not None else (c.demos, cfg.demo.batch_size, None)
+    )
     status = "FAILED"
     try:
         for epoch in bar:
             t_epoch = time.perf_counter()
             train_success, terms = [], []
             for _ in range(cfg.train.cycles):
-                # collect: num_envs * episodes_per_env whole episodes with the exploring policy
-                episodes = split_episodes(next(batches))
-                env_steps += episodes.shape[0]
-                train_success.append(final_step_success(episodes))
-                # write, then refresh the normalisers from HER-relabelled samples of the new episodes
-                c.buffer.extend(episodes)
-                update_normalizers(c.loss.actor, c.sampler, episodes)
-                # learn: n gradient steps on relabelled batches, then one target update
+                if batches is not None:
+                    # collect: num_envs * episodes_per_env whole episodes with the exploring policy
+                    episodes = split_episodes(next(batches))
+                    env_steps += episodes.shape[0]
+                    train_success.append(final_step_success(episodes))
+                    # write, then refresh the normalisers from HER-relabelled samples of the new episodes
+                    c.buffer.extend(episodes)
+                    update_normalizers(c.loss.actor, c.sampler, episodes)
+                # learn: n gradient steps on relabelled batches (+ N_D demo rows), then one target update
                 terms.append(
                     update(
-                        c.loss, c.optim, c.buffer, cfg.train.updates_per_cycle, demo_buffer=c.demos,
-                        batch_size=cfg.train.batch_size, demo_batch_size=cfg.demo.batch_size,
+                        c.loss, c.optim, learn_from, cfg.train.updates_per_cycle, demo_buffer=demo_rows,
+                        batch_size=agent_rows, demo_batch_size=cfg.demo.batch_size,
                     )
                 )
                 updates += cfg.train.updates_per_cycle
-                c.collector.update_policy_weights_()
+                if c.collector is not None:
+                    c.collector.update_policy_weights_()
             ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T)
             elapsed = time.perf_counter() - start
             metrics = {
                 "eval/success_rate": ev["success_rate"],
                 "eval/return": ev["return"],
                 "eval/episodes": ev["episodes"],
-                "train/success_rate": sum(train_success) / len(train_success),
                 "train/env_steps": env_steps,
                 "train/updates": updates,
                 "train/epoch": epoch + 1,
                 "time/steps_per_second": (env_steps - steps_at_start) / elapsed,
+                "time/updates_per_second": (updates - updates_at_start) / elapsed,
                 "time/epoch_seconds": time.perf_counter() - t_epoch,
                 "time/elapsed_seconds": elapsed,
             }
@@ -245,6 +276,8 @@ def main(cfg: Config) -> dict:
                 mean = sum(t[key] for t in terms) / len(terms)
                 name = f"loss/{key[5:]}" if key.startswith("loss_") else f"train/{key}"
                 metrics[name] = mean
+            if train_success:
+                metrics["train/success_rate"] = sum(train_success) / len(train_success)
             history.append(metrics)
             improved = ev["success_rate"] > best
             best = max(best, ev["success_rate"])
@@ -256,8 +289,11 @@ def main(cfg: Config) -> dict:
             last = stop or epoch + 1 == cfg.train.epochs
             # state first, then metrics: a resumed run logs each epoch exactly once
             if cfg.train.state_every and ((epoch + 1) % cfg.train.state_every == 0 or last):
-                save_training_state(run_dir, loss=c.loss, optim=c.optim, buffer=c.buffer, extra={**extra, "metrics": metrics})
-            tracker.log_metrics(metrics, step=env_steps)
+                save_training_state(
+                    run_dir, loss=c.loss, optim=c.optim, buffer=c.buffer if cfg.train.collect else None,
+                    extra={**extra, "metrics": metrics},
+                )
+            tracker.log_metrics(metrics, step=_step(cfg, env_steps, updates))
             if video_env is not None and ((epoch + 1) % cfg.log.video_every == 0 or last):
                 gif = run_dir / "videos" / f"epoch_{epoch + 1:04d}.gif"
                 save_gif(render_episode(video_env, c.policy, T), gif)
@@ -269,7 +305,8 @@ def main(cfg: Config) -> dict:
                 break
         status = "FINISHED"
     finally:
-        c.collector.shutdown()
+        if c.collector is not None:
+            c.collector.shutdown()
         c.eval_env.close()
         if video_env is not None:
             video_env.close()
@@ -279,9 +316,10 @@ def main(cfg: Config) -> dict:
             rows = tracker.local_history()  # the whole run, also across resumptions
             steps = [m["step"] for m in rows]
             curve = plot_curves(
-                {k: (steps, [m[k] for m in rows]) for k in ("eval/success_rate", "train/success_rate")},
+                {k: (steps, [m[k] for m in rows]) for k in ("eval/success_rate", "train/success_rate") if k in rows[-1]},
                 run_dir / "learning_curve.png",
                 f"{cfg.log.method} {cfg.env.task} seed {cfg.train.seed}",
+                xlabel="env steps" if cfg.train.collect else "updates (offline)",
             )
             tracker.log_artifact(curve, "plots")
         tracker.end(status)

@@ -1,6 +1,7 @@
 """Every option of the recipe reaches the object it configures; the recipe learns FetchReach."""
 
 import dataclasses
+import json
 import re
 import subprocess
 import sys
@@ -78,10 +79,12 @@ MAIN_CHECKED = {
 
 
 DEMO_CHECKED = {"agent.lambda_rl", "agent.lambda_bc", "agent.q_filter", "demo.path", "demo.batch_size"}
+# Checked in test_method_plumbing.
+METHOD_CHECKED = {"agent.bc_reduction", "agent.init_actor", "demo.collect_missing", "train.collect"}
 
 
 def test_every_config_field_is_checked():
-    assert set(flatten(Config())) == BUILD_CHECKED | MAIN_CHECKED | DEMO_CHECKED
+    assert set(flatten(Config())) == BUILD_CHECKED | MAIN_CHECKED | DEMO_CHECKED | METHOD_CHECKED
 
 
 def test_demo_plumbing(tmp_path):
@@ -102,7 +105,8 @@ def test_demo_plumbing(tmp_path):
     c.collector.shutdown()
     summary = main(cfg)
     history = summary["history"][-1]
-    assert history["train/demo_rows"] == 16 and "loss/bc" in history and history["train/q_filter_pass"] == 1.0
+    assert history["train/demo_rows"] == 16 and "loss/bc" in history and history["train/bc_accept"] == 1.0
+    assert "train/bc_error" in history
     mlflow.set_tracking_uri(cfg.log.tracking_uri)
     run = mlflow.get_run(summary["run_id"])
     assert run.data.tags["demo_set"] == str(tmp_path / "demos") and run.data.tags["demo_episodes"] == "2"
@@ -112,6 +116,69 @@ def test_demo_plumbing(tmp_path):
         build(no_demos)
     ours = cli(["push-ours"])
     assert ours.demo.path == "demos/data/push_100" and ours.agent.lambda_bc == 1 / 128 and ours.log.method == "ours"
+
+
+def test_method_presets_differ_only_where_the_paper_says():
+    from recipes.presets import METHODS
+
+    ours = flatten(cli(["pick-and-place-ours"]))
+    assert ours["demo.path"] == "demos/data/pick_and_place_100" and ours["demo.collect_missing"]
+    assert (ours["agent.lambda_rl"], ours["agent.lambda_bc"], ours["agent.q_filter"]) == (1e-3, 1 / 128, True)
+    her = flatten(cli(["pick-and-place-her"]))
+    expected = {
+        "no-bc": {"agent.lambda_rl": 1.0, "agent.lambda_bc": 0.0, "log.method": "no_bc"},
+        "no-qfilter": {"agent.q_filter": False, "log.method": "no_qfilter"},
+        "no-her": {"her.k": 0.0, "log.method": "no_her"},
+        "bc": {"her.k": 0.0, "agent.lambda_rl": 0.0, "agent.lambda_bc": 1.0, "agent.q_filter": False,
+               "agent.bc_reduction": "mean", "train.collect": False, "train.epochs": 20, "train.cycles": 10,
+               "log.method": "bc"},
+    }
+    for name, changes in expected.items():
+        cfg = flatten(cli([f"pick-and-place-{name}"]))
+        assert {k: v for k, v in cfg.items() if ours[k] != v} == changes, name
+    bc_her = flatten(cli(["pick-and-place-bc-her"]))
+    assert {k: v for k, v in bc_her.items() if her[k] != v} == {"log.method": "bc_her"}
+    paper = flatten(cli(["pick-and-place-ours-paper"]))
+    assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] == 1 / 128
+    assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper"}
+
+
+def test_method_plumbing(tmp_path):
+    """bc learns offline (no env steps, metrics against updates); bc-her starts from its actor;
+    collect_missing makes the default demo set; bc_reduction reaches the loss."""
+    demo_dir = tmp_path / "reach_100"
+    base = ["--log.tracking-uri", f"sqlite:///{tmp_path}/mlflow.db", "--log.out-dir", str(tmp_path / "runs"),
+            "--log.no-progress", "--eval.n-test-rollouts", "2", "--eval.num-envs", "2", "--train.threads", "1",
+            "--demo.path", str(demo_dir)]
+    bc = cli(["reach-bc", *base, "--train.epochs", "2", "--train.cycles", "2", "--train.updates-per-cycle", "5",
+              "--demo.collect-missing"])
+    c = build(bc)  # collects the missing default demo set
+    assert c.collector is None and not c.loss.uses_critic and c.loss.bc_reduction == "mean"
+    assert json.loads((demo_dir / "metadata.json").read_text())["num_episodes"] == 100
+    summary = main(bc)
+    assert summary["env_steps"] == 0 and summary["updates"] == 20
+    client = mlflow.MlflowClient(bc.log.tracking_uri)
+    assert [m.step for m in client.get_metric_history(summary["run_id"], "eval/success_rate")] == [10, 20]
+    assert "train/success_rate" not in summary["history"][-1] and "loss/value" not in summary["history"][-1]
+    best = tmp_path / "runs" / summary["run_id"] / "best.pt"
+
+    with pytest.raises(ValueError, match="pass --agent.init-actor"):
+        build(cli(["reach-bc-her", *base]))
+    bc_her = cli(["reach-bc-her", *base, "--agent.init-actor", str(best), "--env.num-envs", "1"])
+    c = build(bc_her)
+    saved = torch.load(best, weights_only=True)["loss"]
+    for name, p in c.loss.actor.state_dict().items():
+        assert torch.equal(p, saved[f"actor.{name}"]), name
+    for p, tp in zip(c.loss.actor.net.parameters(), c.loss.target_actor.net.parameters()):
+        assert torch.equal(p, tp)
+    c.collector.shutdown()
+    wrong = cli(["reach-bc-her", *base, "--agent.init-actor", str(best), "--agent.hidden", "8", "8"])
+    with pytest.raises(ValueError, match=r"best.pt does not match this actor"):
+        build(wrong)
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        build(cli(["reach-bc-her", *base, "--agent.init-actor", str(tmp_path / "missing.pt")]))
+    with pytest.raises(ValueError, match="needs demonstrations: set --demo.path"):
+        build(dataclasses.replace(bc, demo=dataclasses.replace(bc.demo, path=None)))
 
 
 def test_build_plumbing(tmp_path):
@@ -182,12 +249,12 @@ def test_cli_presets_and_overrides():
     cfg = cli(["push-paper", "--train.batch-size", "512", "--her.k", "2"])
     assert cfg.env.task == "FetchPush-v4" and cfg.agent.hidden == (256, 256, 256, 256)
     assert cfg.train.batch_size == 512 and cfg.her.k == 2.0 and cfg.explore.noise == "uniform"
-    assert set(presets()) >= {"reach-baselines", "push-baselines", "slide-paper", "pick-and-place-paper"}
+    assert set(presets()) >= {"reach-her", "push-her", "slide-paper", "pick-and-place-paper", "pick-and-place-ours", "push-bc", "slide-no-her"}
 
 
 def test_help_documents_every_option():
     out = subprocess.run(
-        [sys.executable, "-m", "recipes.train", "push-baselines", "--help"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "recipes.train", "push-her", "--help"], capture_output=True, text=True, check=True
     ).stdout
     for name in flatten(Config()):
         flag = "--" + name.replace("_", "-")
@@ -292,7 +359,7 @@ def test_kill_and_resume_loses_nothing(tmp_path):
 
     cfg = custom_config(tmp_path)
     args = [
-        sys.executable, "-m", "recipes.train", "reach-baselines", "--env.num-envs", "3", "--train.epochs", "30",
+        sys.executable, "-m", "recipes.train", "reach-her", "--env.num-envs", "3", "--train.epochs", "30",
         "--train.cycles", "3", "--train.episodes-per-env", "2", "--train.updates-per-cycle", "3",
         "--train.batch-size", "64", "--train.buffer-size", "5000", "--train.seed", "7", "--eval.n-test-rollouts", "3",
         "--eval.num-envs", "2", "--log.tracking-uri", cfg.log.tracking_uri, "--log.out-dir", cfg.log.out_dir,
