@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's two entry points; each creates the virtual environment first if it is missing.
-#   bash run.sh train [PRESET] [FLAGS...]   DDPG+HER (default: FetchPush-v4, 5 epochs), MLflow in ./mlflow.db
+#   bash run.sh train [PRESET] [FLAGS...]   default: the paper's method on FetchPickAndPlace-v4 for 5 epochs
+#                                           (collects the default demo set first if missing), MLflow in ./mlflow.db
 #   bash run.sh test  [PYTEST ARGS...]      the test suite
 # Environment: VENV (default .venv), PYTHON (default python3.11, else python3 if it is >= 3.11).
 set -euo pipefail
@@ -34,7 +35,7 @@ cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
   train)
-    if [ $# -eq 0 ]; then set -- push-baselines --train.epochs 5; fi
+    if [ $# -eq 0 ]; then set -- pick-and-place-ours --train.epochs 5; fi
     exec "$VENV/bin/python" -m recipes.train "$@"
     ;;
   test)

@@ -10,6 +10,9 @@ Reads every finished run that has ``method`` and ``task`` tags, and writes to ``
 - ``<task>.png``: success vs env steps per method, the median over seeds as a line and each seed
   drawn lightly.
 
+Offline runs (``train.collect=False``, the ``bc`` method) use no env steps: per seed, the best
+run of a sweep counts (the paper reports its best BC policy), drawn as a dashed level.
+
 The files are also logged as artifacts of a run named ``report`` in the experiment ``reports``.
 """
 
@@ -46,9 +49,22 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         if history:
             out[(tags["method"], tags["task"])].append(
                 {"run_id": run.info.run_id, "seed": tags.get("seed", "?"),
+                 "offline": run.data.params.get("train.collect") == "False",
                  "steps": [m.step for m in history], "values": [m.value for m in history]}
             )
-    return out
+    return {key: _best_offline_per_seed(rs) for key, rs in out.items()}
+
+
+def _best_offline_per_seed(runs: list[dict]) -> list[dict]:
+    """Online runs as they are; of offline runs, the best (by best success) per seed, with the sweep size."""
+    online = [r for r in runs if not r["offline"]]
+    best: dict[str, dict] = {}
+    for r in (r for r in runs if r["offline"]):
+        n = best.get(r["seed"], {}).get("sweep", 0) + 1
+        if r["seed"] not in best or max(r["values"]) > max(best[r["seed"]]["values"]):
+            best[r["seed"]] = r
+        best[r["seed"]]["sweep"] = n
+    return online + list(best.values())
 
 
 def steps_to(values: list[float], steps: list[int], threshold: float = 0.9) -> int | None:
@@ -86,6 +102,10 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path) -> list[Pat
                 cells.append("-")
                 continue
             best = statistics.median(max(r["values"]) for r in rs)
+            if all(r["offline"] for r in rs):
+                sweep = max(r.get("sweep", 1) for r in rs)
+                cells.append(f"{best:.2f} ({len(rs)} seeds, best of {sweep} configs; offline, 0 env steps)")
+                continue
             reach = [steps_to(r["values"], r["steps"]) for r in rs]
             reached = [s for s in reach if s is not None]
             to90 = f"{statistics.median(reached):,.0f}" if len(reached) == len(rs) else f"{len(reached)}/{len(rs)} reached"
@@ -99,6 +119,10 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path) -> list[Pat
             if not rs:
                 continue
             color = f"C{i}"
+            if all(r["offline"] for r in rs):
+                level = statistics.median(max(r["values"]) for r in rs)
+                ax.axhline(level, color=color, ls="--", lw=1.5, label=f"{method} (offline, best policy)")
+                continue
             for r in rs:
                 ax.plot(r["steps"], r["values"], color=color, alpha=0.25, lw=0.8)
             steps, med = median_curve(rs)

@@ -7,9 +7,10 @@ from recipes.report import main as report_main
 from recipes.report import median_curve, steps_to
 
 
-def log_run(method, task, seed, values, group="g"):
+def log_run(method, task, seed, values, group="g", offline=False):
     with mlflow.start_run(run_name=f"{method}-{seed}"):
         mlflow.set_tags({"method": method, "task": task, "seed": seed, "group": group})
+        mlflow.log_param("train.collect", not offline)
         for i, v in enumerate(values):
             mlflow.log_metric("eval/success_rate", v, step=(i + 1) * 1000)
 
@@ -23,11 +24,16 @@ def test_report_table_and_figures(tmp_path):
     log_run("ours", "FetchPush-v4", 2, [0.0, 0.3, 0.8])
     log_run("her", "FetchPush-v4", 0, [0.0, 0.1, 0.2])
     log_run("her", "FetchPush-v4", 1, [0.0, 0.0, 0.9], group="other")
+    # a BC sweep of three configs on seed 0 (offline): the best policy counts
+    log_run("bc", "FetchPush-v4", 0, [0.3, 0.4], offline=True)
+    log_run("bc", "FetchPush-v4", 0, [0.6, 0.5], offline=True)
+    log_run("bc", "FetchPush-v4", 0, [0.2, 0.1], offline=True)
     files = report_main(["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--group", "g"])
     text = (tmp_path / "report" / "report.md").read_text()
     # ours: best per seed 1.0, 0.95, 0.8 -> median 0.95; 2 of 3 seeds reached 0.9
     assert "| ours | 0.95 (3 seeds; 2/3 reached) |" in text
     assert "| her | 0.20 (1 seeds; 0/1 reached) |" in text  # the 'other' group is left out
+    assert "| bc | 0.60 (1 seeds, best of 3 configs; offline, 0 env steps) |" in text
     assert (tmp_path / "report" / "FetchPush-v4.png").stat().st_size > 1000
     reports = mlflow.search_runs(experiment_names=["reports"])
     assert len(reports) == 1
