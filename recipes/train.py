@@ -1,8 +1,10 @@
-"""DDPG + HER on a Fetch task, tracked in MLflow.
+"""DDPG + HER with or without demonstrations (Nair et al. 2018) on a Fetch task, tracked in MLflow.
 
-    python -m recipes.train push-her                      # FetchPush-v4, baselines' defaults
-    python -m recipes.train reach-her --train.epochs 5    # any field can be overridden
-    python -m recipes.train push-paper --help                   # every option, documented
+    python -m recipes.train pick-and-place-ours           # the paper's method (collects the demos if missing)
+    python -m recipes.train push-her --train.epochs 5     # DDPG+HER; any field can be overridden
+    python -m recipes.train push-bc --help                # every option, documented
+
+Presets are TASK-METHOD (recipes/presets.py); the methods differ only by configuration.
 
 Reads top to bottom: build the env, networks, loss, buffer and collector from the config, then
 for each epoch: cycles of (collect episodes -> write them to the HER buffer -> update the
