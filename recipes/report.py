@@ -48,8 +48,9 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         history = sorted(client.get_metric_history(run.info.run_id, KEY), key=lambda m: m.step)
         if history:
             out[(tags["method"], tags["task"])].append(
-                {"run_id": run.info.run_id, "seed": tags.get("seed", "?"),
+                {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
                  "offline": run.data.params.get("train.collect") == "False",
+                 "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
                  "steps": [m.step for m in history], "values": [m.value for m in history]}
             )
     return {key: _best_offline_per_seed(rs) for key, rs in out.items()}
@@ -111,6 +112,22 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path) -> list[Pat
             to90 = f"{statistics.median(reached):,.0f}" if len(reached) == len(rs) else f"{len(reached)}/{len(rs)} reached"
             cells.append(f"{best:.2f} ({len(rs)} seeds; {to90})")
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Runs (steps: env steps, or updates for offline runs; wall: MLflow start to end, including any pause "
+        "before a resume):",
+        "",
+        "| method | task | seed | run name | run id | steps | first >= 0.9 | best | final | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (method, task), rs in sorted(runs.items()):
+        for r in sorted(rs, key=lambda r: str(r["seed"])):
+            first = steps_to(r["values"], r["steps"])
+            lines.append(
+                f"| {method} | {task} | {r['seed']} | {r.get('name', '')} | `{r['run_id']}` | {r['steps'][-1]:,} | "
+                f"{'-' if first is None else f'{first:,}'} | {max(r['values']):.2f} | {r['values'][-1]:.2f} | "
+                f"{r.get('wall_s', 0):.0f} |"
+            )
     files = [out / "report.md"]
     for task in tasks:
         fig, ax = plt.subplots(figsize=(6, 4))

@@ -1,5 +1,7 @@
 """The report reads MLflow and writes the paper-style table and figures."""
 
+import re
+
 import mlflow
 import pytest
 
@@ -34,6 +36,10 @@ def test_report_table_and_figures(tmp_path):
     assert "| ours | 0.95 (3 seeds; 2/3 reached) |" in text
     assert "| her | 0.20 (1 seeds; 0/1 reached) |" in text  # the 'other' group is left out
     assert "| bc | 0.60 (1 seeds, best of 3 configs; offline, 0 env steps) |" in text
+    # one row per counted run (seed 0 first reached 0.9 at 2,000; seed 2 never), one bc row (the sweep's best)
+    assert re.search(r"\| ours \| FetchPush-v4 \| 0 \| ours-0 \| `\w+` \| 3,000 \| 2,000 \| 1.00 \| 1.00 \|", text)
+    assert re.search(r"\| ours \| FetchPush-v4 \| 2 \| ours-2 \| `\w+` \| 3,000 \| - \| 0.80 \| 0.80 \|", text)
+    assert text.count("| bc | FetchPush-v4 |") == 1
     assert (tmp_path / "report" / "FetchPush-v4.png").stat().st_size > 1000
     reports = mlflow.search_runs(experiment_names=["reports"])
     assert len(reports) == 1
