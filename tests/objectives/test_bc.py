@@ -101,7 +101,7 @@ def test_bc_gradient_reaches_the_actor_and_not_the_critic():
 
 def test_bc_needs_the_demo_mask_and_valid_weights():
     loss = linear_critic_loss(lambda_bc=0.1)
-    with pytest.raises(KeyError, match="needs the demo mask 'is_demo'"):
+    with pytest.raises(KeyError, match=r"GoalDDPGLoss\(lambda_bc=0.1\): the batch has no demo mask 'is_demo'"):
         loss(batch().exclude("is_demo"))
     assert "loss_bc" not in linear_critic_loss()(batch().exclude("is_demo")).keys()
     with pytest.raises(ValueError, match="lambda_rl and lambda_bc"):

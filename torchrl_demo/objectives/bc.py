@@ -48,6 +48,16 @@ def bc_loss(policy_action: torch.Tensor, demo_action: torch.Tensor, mask: torch.
     return per_row.sum()
 
 
+def demo_mask(td: TensorDictBase, key: NestedKey, owner: str) -> torch.Tensor:
+    """The flat bool ``is_demo`` mask of a batch; a clear error naming ``owner`` if it is missing."""
+    demo = td.get(key, None)
+    if demo is None:
+        raise KeyError(
+            f"{owner}: the batch has no demo mask {key!r} (torchrl_demo.data.demos.sample_mixed writes it)."
+        )
+    return demo.reshape(-1).bool()
+
+
 def q_filtered_bc(
     policy_action: torch.Tensor,
     demo_action: torch.Tensor,
@@ -214,13 +224,7 @@ class QFilteredBCLoss(LossModule):
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
-        demo = td.get(k.is_demo, None)
-        if demo is None:
-            raise KeyError(
-                f"QFilteredBCLoss: the batch has no demo mask {k.is_demo!r} "
-                "(torchrl_demo.data.demos.sample_mixed writes it)."
-            )
-        demo_rows = td[demo.reshape(-1).bool()]
+        demo_rows = td[demo_mask(td, k.is_demo, "QFilteredBCLoss")]
         demo_action = demo_rows.get(k.action)
         pi = self.actor_network(demo_rows.select(*self.actor_network.in_keys).copy()).get(k.action)
         q_demo = q_pi = None

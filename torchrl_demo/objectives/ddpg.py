@@ -11,7 +11,7 @@ from torch.func import functional_call
 from torchrl.objectives import LossModule
 
 from torchrl_demo.modules.networks import GoalActor, GoalCritic
-from torchrl_demo.objectives.bc import Reduction, q_filtered_bc
+from torchrl_demo.objectives.bc import Reduction, demo_mask, q_filtered_bc
 
 __all__ = ["GoalDDPGLoss"]
 
@@ -183,13 +183,7 @@ class GoalDDPGLoss(LossModule):
 
     def _bc_terms(self, td, pi, q, q_pi) -> dict:
         k = self.tensor_keys
-        demo = td.get(k.is_demo, None)
-        if demo is None:
-            raise KeyError(
-                f"GoalDDPGLoss: lambda_bc={self.lambda_bc} needs the demo mask {k.is_demo!r} in the batch "
-                "(torchrl_demo.data.demos.sample_mixed writes it)."
-            )
-        demo = demo.reshape(-1).bool()
+        demo = demo_mask(td, k.is_demo, f"GoalDDPGLoss(lambda_bc={self.lambda_bc})")
         out = q_filtered_bc(
             pi[demo], td.get(k.action)[demo], None if q is None else q[demo], None if q_pi is None else q_pi[demo],
             lambda_bc=self.lambda_bc, use_q_filter=self.q_filter, reduction=self.bc_reduction,
