@@ -161,6 +161,15 @@ def test_method_plumbing(tmp_path):
     assert [m.step for m in client.get_metric_history(summary["run_id"], "eval/success_rate")] == [10, 20]
     assert "train/success_rate" not in summary["history"][-1] and "loss/value" not in summary["history"][-1]
     best = tmp_path / "runs" / summary["run_id"] / "best.pt"
+    from recipes.evaluate import main as evaluate_main
+
+    out = evaluate_main([str(best), "--episodes", "4", "--num-envs", "2", "--log-to-run",
+                         "--tracking-uri", bc.log.tracking_uri])
+    assert out["episodes"] == 4 and out["task"] == "FetchReach-v4" and 0.0 <= out["success_rate"] <= 1.0
+    logged = client.get_metric_history(summary["run_id"], "reeval_best/success_rate")
+    assert [m.value for m in logged] == [out["success_rate"]] and logged[0].step == out["epoch"]
+    with pytest.raises(FileNotFoundError, match="evaluate: no checkpoint at"):
+        evaluate_main([str(tmp_path / "nope.pt")])
 
     with pytest.raises(ValueError, match="pass --agent.init-actor"):
         build(cli(["reach-bc-her", *base]))
