@@ -105,8 +105,17 @@ METHODS = {
     "paper": paper,
     "ours-paper": lambda task: ours(task, paper(task)),
 }
-_DOCS = {name: " ".join((fn.__doc__ or "").split(". ")[0].split()) for name, fn in METHODS.items()}
-_DOCS["ours-paper"] = "the paper's method with its hyperparameters (4x256, batch 1024 + 128 demo rows)"
+_DOCS = {
+    "her": "DDPG+HER, openai/baselines' single-worker settings (paper: HER)",
+    "ours": "the paper's method, Ours: + 128 demo rows per batch and the Q-filtered BC loss",
+    "bc": "behaviour cloning on the demos only, offline (paper: BC)",
+    "bc-her": "DDPG+HER from a BC actor, --agent.init-actor runs/<bc_run>/best.pt (paper: BC+HER)",
+    "no-bc": "ablation No BC: demo rows replayed, no BC loss",
+    "no-qfilter": "ablation No Q-Filter: BC on every demo row",
+    "no-her": "ablation No HER: ours without hindsight relabelling",
+    "paper": "DDPG+HER with the paper's hyperparameters (4x256, batch 1024)",
+    "ours-paper": "the paper's method with its hyperparameters (4x256, batch 1024 + 128 demo rows)",
+}
 
 
 def reach_ci() -> Config:

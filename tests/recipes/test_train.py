@@ -141,6 +141,8 @@ def test_method_presets_differ_only_where_the_paper_says():
     paper = flatten(cli(["pick-and-place-ours-paper"]))
     assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] == 1 / 128
     assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper"}
+    # each description gives the paper's name of the method
+    assert all("paper" in d or "ablation" in d for name, (d, _) in presets().items() if name != "reach-ci")
 
 
 def test_method_plumbing(tmp_path):
