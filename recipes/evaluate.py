@@ -16,13 +16,11 @@ import argparse
 import os
 from pathlib import Path
 
-import torch
-
 from recipes.tracking import DEFAULT_TRACKING_URI
+from recipes.train import make_networks
 from torchrl_demo.envs import make_fetch_env
-from torchrl_demo.modules import make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss
-from torchrl_demo.trainers import evaluate, load_checkpoint
+from torchrl_demo.trainers import evaluate, read_checkpoint
 
 EVAL_SEED_OFFSET = 10_000_000
 
@@ -32,20 +30,22 @@ def evaluate_checkpoint(path: str | Path, episodes: int, *, seed: int = 0, num_e
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"evaluate: no checkpoint at {path}.")
-    extra = torch.load(path, weights_only=True, map_location="cpu").get("extra", {})
+    state = read_checkpoint(path)
+    extra = state["extra"]
     config = extra.get("config")
     if not isinstance(config, dict) or "env.task" not in config:
         raise ValueError(f"evaluate: {path} has no recipe config in 'extra' (was it written by recipes.train?).")
-    task, hidden = config["env.task"], tuple(config["agent.hidden"])
+    task = config["env.task"]
     env = make_fetch_env(task, num_envs=num_envs, seed=EVAL_SEED_OFFSET + seed)
     try:
-        obs_spec, action_spec = env.observation_spec_unbatched, env.action_spec_unbatched
-        policy, actor, critic = make_actor_critic(
-            obs_spec["observation"].shape[-1], obs_spec["desired_goal"].shape[-1],
-            action_spec.space.low, action_spec.space.high, hidden=hidden,
-            norm_eps=config["agent.norm_eps"], norm_clip=config["agent.norm_clip"],
+        policy, actor, critic = make_networks(
+            env, hidden=tuple(config["agent.hidden"]), norm_eps=config["agent.norm_eps"],
+            norm_clip=config["agent.norm_clip"],
         )
-        load_checkpoint(path, loss=GoalDDPGLoss(actor, critic))
+        try:
+            GoalDDPGLoss(actor, critic).load_state_dict(state["loss"])
+        except RuntimeError as err:
+            raise ValueError(f"evaluate: {path} does not match the networks its config describes: {err}") from None
         result = evaluate(env, policy, episodes, config["env.max_episode_steps"])
     finally:
         env.close()

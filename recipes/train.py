@@ -68,6 +68,15 @@ class Components:
     demo_metadata: dict | None = None
 
 
+def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float):
+    """``(policy, actor, critic)`` sized from ``env``'s specs (observation, goal, action bounds)."""
+    obs_spec, action_spec = env.observation_spec_unbatched, env.action_spec_unbatched
+    return make_actor_critic(
+        obs_spec["observation"].shape[-1], obs_spec["desired_goal"].shape[-1],
+        action_spec.space.low, action_spec.space.high, hidden=hidden, norm_eps=norm_eps, norm_clip=norm_clip,
+    )
+
+
 def build(cfg: Config) -> Components:
     """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
     _check_episode_length(cfg)
@@ -83,17 +92,10 @@ def build(cfg: Config) -> Components:
         torch.set_num_threads(cfg.train.threads)
     env = make_fetch_env(cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel, seed=cfg.train.seed)
     eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=cfg.train.seed + 100_000)
-    action_spec = env.action_spec_unbatched
-    obs_spec = env.observation_spec_unbatched
-    policy, actor, critic = make_actor_critic(
-        obs_spec["observation"].shape[-1],
-        obs_spec["desired_goal"].shape[-1],
-        action_spec.space.low,
-        action_spec.space.high,
-        hidden=cfg.agent.hidden,
-        norm_eps=cfg.agent.norm_eps,
-        norm_clip=cfg.agent.norm_clip,
+    policy, actor, critic = make_networks(
+        env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip
     )
+    action_spec = env.action_spec_unbatched
     exploration = GoalExploration(
         action_spec.space.low,
         action_spec.space.high,

@@ -34,15 +34,20 @@ def q_filter(q_demo_action: torch.Tensor, q_policy_action: torch.Tensor) -> torc
     return (q_demo_action.detach() > q_policy_action.detach()).reshape(q_demo_action.shape[0], -1).any(-1)
 
 
-def bc_loss(policy_action: torch.Tensor, demo_action: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """``sum_i ||pi(s_i) - a_i||^2 * mask_i`` over the rows (a sum, as in the paper and baselines;
-    weight it with ``1 / N_D`` to get a per-demo mean)."""
+def _squared_error(policy_action: torch.Tensor, demo_action: torch.Tensor) -> torch.Tensor:
+    """``||pi(s_i) - a_i||^2`` per row, ``[B]``."""
     if policy_action.shape != demo_action.shape:
         raise ValueError(
             f"bc_loss: policy and demo actions must have the same shape, got {tuple(policy_action.shape)} and "
             f"{tuple(demo_action.shape)}."
         )
-    per_row = (policy_action - demo_action).pow(2).reshape(policy_action.shape[0], -1).sum(-1)
+    return (policy_action - demo_action).pow(2).reshape(policy_action.shape[0], -1).sum(-1)
+
+
+def bc_loss(policy_action: torch.Tensor, demo_action: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``sum_i ||pi(s_i) - a_i||^2 * mask_i`` over the rows (a sum, as in the paper and baselines;
+    weight it with ``1 / N_D`` to get a per-demo mean)."""
+    per_row = _squared_error(policy_action, demo_action)
     if mask is not None:
         per_row = per_row * mask.to(per_row.dtype)
     return per_row.sum()
@@ -91,16 +96,16 @@ def q_filtered_bc(
         keep = q_filter(q_demo_action, q_policy_action)
     else:
         keep = torch.ones(n, dtype=torch.bool, device=policy_action.device)
-    total = bc_loss(policy_action, demo_action, keep)
+    per_row = _squared_error(policy_action, demo_action)
+    total = (per_row * keep.to(per_row.dtype)).sum()
     weight = (1.0 / max(n, 1)) if lambda_bc is None else float(lambda_bc)
     if reduction == "mean":
         total = total / keep.sum().clamp_min(1)
     zero = policy_action.new_zeros(())
     with torch.no_grad():
-        error = (policy_action - demo_action).pow(2).reshape(n, -1).sum(-1)
         out = {
             "bc_accept": keep.float().mean() if n else zero,
-            "bc_error": error.mean() if n else zero,
+            "bc_error": per_row.mean() if n else zero,
         }
         if q_demo_action is not None and q_policy_action is not None:
             out["q_demo_minus_pi"] = (q_demo_action - q_policy_action).mean() if n else zero

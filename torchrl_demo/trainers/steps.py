@@ -27,6 +27,7 @@ __all__ = [
     "load_actor",
     "load_checkpoint",
     "load_training_state",
+    "read_checkpoint",
     "render_episode",
     "save_checkpoint",
     "save_gif",
@@ -188,18 +189,25 @@ def save_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimize
     return path
 
 
-def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers | None = None) -> dict[str, Any]:
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The ``{"loss", "optim", "extra"}`` dict of a checkpoint, loaded with ``weights_only=True``
+    (it cannot run code); clear errors for a missing, unreadable or foreign file."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"load_checkpoint: no checkpoint at {path}.")
+        raise FileNotFoundError(f"no checkpoint at {path}.")
     try:
         # weights_only: a checkpoint holds tensors, numbers, strings and containers only; it cannot run code
         state = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as err:  # corrupt, truncated, or holding objects weights_only refuses
-        raise ValueError(f"load_checkpoint: {path} is not a readable checkpoint ({type(err).__name__}: {err}).") from None
+        raise ValueError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err}).") from None
     for key in ("loss", "optim", "extra"):
         if not isinstance(state, dict) or key not in state:
-            raise ValueError(f"load_checkpoint: {path} has no {key!r} entry; not a torchrl-demo checkpoint.")
+            raise ValueError(f"{path} has no {key!r} entry; not a torchrl-demo checkpoint.")
+    return state
+
+
+def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers | None = None) -> dict[str, Any]:
+    state = read_checkpoint(path)
     try:
         loss.load_state_dict(state["loss"])
         if optim is not None:
@@ -213,14 +221,8 @@ def load_actor(path: str | Path, *, loss: GoalDDPGLoss) -> dict[str, Any]:
     """Initialises the actor (weights, normalisers) and its target from the actor of the
     checkpoint at ``path`` (e.g. a ``bc`` run's ``best.pt``); the critic is left as it is.
     Returns the checkpoint's ``extra``."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"load_actor: no checkpoint at {path}.")
-    try:
-        state = torch.load(path, weights_only=True, map_location="cpu")
-        weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
-    except Exception as err:
-        raise ValueError(f"load_actor: {path} is not a readable torchrl-demo checkpoint ({type(err).__name__}: {err}).") from None
+    state = read_checkpoint(path)
+    weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
     if not weights:
         raise ValueError(f"load_actor: {path} holds no actor weights (no 'actor.*' entries under 'loss').")
     try:
@@ -228,7 +230,7 @@ def load_actor(path: str | Path, *, loss: GoalDDPGLoss) -> dict[str, Any]:
     except RuntimeError as err:
         raise ValueError(f"load_actor: the actor in {path} does not match this actor (hidden sizes, task?): {err}") from None
     loss.target_actor.net.load_state_dict(loss.actor.net.state_dict())
-    return state.get("extra", {})
+    return state["extra"]
 
 
 def save_training_state(
