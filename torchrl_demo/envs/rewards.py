@@ -22,7 +22,12 @@ class SparseGoalReward:
     Called as ``reward_fn(achieved_goal, desired_goal)`` on tensors of shape ``[..., goal_dim]``,
     it returns a float tensor of shape ``[...]``: ``0.0`` where the distance is at most the
     threshold, ``-1.0`` otherwise (the same shape and values as ``env.unwrapped.compute_reward``).
+
+    ``reward_range = (-1.0, 0.0)``: the smallest and largest reward it can return; losses derive
+    their target clipping from it (``[r_min / (1 - gamma), r_max / (1 - gamma)]``).
     """
+
+    reward_range: tuple[float, float] = (-1.0, 0.0)
 
     def __init__(self, distance_threshold: float = 0.05):
         if not distance_threshold > 0:
