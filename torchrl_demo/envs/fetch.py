@@ -11,6 +11,7 @@ parallel=True)``) or give them to a multi-worker collector.
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -56,12 +57,19 @@ class FetchEnv(EnvBase):
     ``desired_goal``, ``is_success`` (``info["is_success"]``); ``reward`` ``[..., 1]``;
     ``done``/``terminated``/``truncated`` ``[..., 1]``. Episodes are truncated by gymnasium's
     ``TimeLimit`` (50 steps) and never terminated. ``set_seed(s)`` seeds copy ``i`` with ``s + i``
-    at its next reset. ``gym_envs`` gives the underlying gymnasium envs (``.unwrapped`` for
+    at its next reset; :meth:`seed_copies` gives each copy a seed of its own (independent streams,
+    e.g. from :class:`~torchrl_demo.trainers.SeedTree`), as does ``seeds=[...]`` at construction. ``gym_envs`` gives the underlying gymnasium envs (``.unwrapped`` for
     ``compute_reward`` and the MuJoCo model/data).
     """
 
     def __init__(
-        self, task: str, *, num_envs: int | None = None, device: str | torch.device = "cpu", render_mode: str | None = None
+        self,
+        task: str,
+        *,
+        num_envs: int | None = None,
+        device: str | torch.device = "cpu",
+        render_mode: str | None = None,
+        seeds: Sequence[int] | None = None,
     ):
         _check_task(task)
         if num_envs is not None and num_envs < 1:
@@ -76,6 +84,8 @@ class FetchEnv(EnvBase):
         self.gym_envs = [gym.make(task, render_mode=render_mode) for _ in range(n)]
         self.max_episode_steps = self.gym_envs[0].spec.max_episode_steps
         self._seeds: list[int | None] = [None] * n
+        if seeds is not None:
+            self.seed_copies(seeds)
         space = self.gym_envs[0].observation_space
         self._dims = {key: int(space[key].shape[0]) for key in _OBS_KEYS}
         self._last = {key: np.zeros((n, d), dtype=np.float32) for key, d in self._dims.items()}
@@ -141,9 +151,18 @@ class FetchEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             return
-        self._seeds = [seed + i for i in range(len(self.gym_envs))]
-        for i, env in enumerate(self.gym_envs):
-            env.action_space.seed(seed + i)
+        self.seed_copies([seed + i for i in range(len(self.gym_envs))])
+
+    def seed_copies(self, seeds: Sequence[int]) -> None:
+        """Copy ``i`` is reset with ``seeds[i]`` at its next reset (and its action space seeded)."""
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != len(self.gym_envs):
+            raise ValueError(f"FetchEnv.seed_copies: got {len(seeds)} seeds for {len(self.gym_envs)} copies.")
+        if any(s < 0 for s in seeds):
+            raise ValueError(f"FetchEnv.seed_copies: seeds must be >= 0, got {seeds}.")
+        self._seeds = list(seeds)
+        for env, seed in zip(self.gym_envs, seeds):
+            env.action_space.seed(seed)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for env in self.gym_envs:
@@ -156,7 +175,7 @@ def make_fetch_env(
     *,
     num_envs: int = 1,
     parallel: bool = False,
-    seed: int | None = None,
+    seed: int | Sequence[int] | None = None,
     device: str = "cpu",
 ) -> EnvBase:
     """Builds a batched TorchRL env (batch size ``[num_envs]``) for a Fetch task.
@@ -166,17 +185,26 @@ def make_fetch_env(
         num_envs: number of copies.
         parallel: step each copy in its own worker process (``ParallelEnv`` of unbatched
             :class:`FetchEnv`); otherwise one in-process :class:`FetchEnv` steps them in turn.
-        seed: copy ``i`` is seeded with ``seed + i``.
+        seed: an int: copy ``i`` is seeded with ``seed + i``; a sequence of ``num_envs`` ints: copy
+            ``i`` is seeded with ``seed[i]`` (independent streams, see
+            :class:`~torchrl_demo.trainers.SeedTree`).
         device: device of the env outputs.
     """
     _check_task(task)
     if num_envs < 1:
         raise ValueError(f"make_fetch_env: num_envs must be >= 1, got {num_envs}.")
+    seeds = None
+    if seed is not None and not isinstance(seed, int):
+        seeds = [int(s) for s in seed]
+        if len(seeds) != num_envs:
+            raise ValueError(f"make_fetch_env: got {len(seeds)} seeds for num_envs={num_envs}.")
     if parallel:
-        env: EnvBase = ParallelEnv(num_envs, functools.partial(FetchEnv, task, device=device), mp_start_method="spawn")
+        make = functools.partial(FetchEnv, task, device=device)
+        kwargs = [{"seeds": [s]} for s in seeds] if seeds is not None else None  # one seed per worker's env
+        env: EnvBase = ParallelEnv(num_envs, make, create_env_kwargs=kwargs, mp_start_method="spawn")
     else:
-        env = FetchEnv(task, num_envs=num_envs, device=device)
-    if seed is not None:
+        env = FetchEnv(task, num_envs=num_envs, device=device, seeds=seeds)
+    if isinstance(seed, int):
         env.set_seed(seed)
     return env
 

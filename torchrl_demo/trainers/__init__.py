@@ -1,5 +1,7 @@
 """The steps of the off-policy goal-conditioned loop, as separate functions with explicit state."""
 
+from torchrl_demo.trainers.seeds import EVAL_TASKS, ROLES, SELECTION_TASKS, SeedTree
+
 from torchrl_demo.trainers.steps import (
     DDPGOptimizers,
     evaluate,
@@ -18,6 +20,10 @@ from torchrl_demo.trainers.steps import (
 )
 
 __all__ = [
+    "EVAL_TASKS",
+    "ROLES",
+    "SELECTION_TASKS",
+    "SeedTree",
     "DDPGOptimizers",
     "evaluate",
     "final_step_success",
