@@ -4,7 +4,8 @@
     python -m demos.collect --task FetchPush-v4 --episodes 100 --out demos/data/push_100 --render 3
     python -m demos.collect --task FetchSlide-v4 --episodes 100 --out demos/data/slide_100 --only-success
 
-Deterministic for a given --seed and quality: episode i is reset with seed + i. Prints the
+Deterministic for a given --seed and quality: attempt i is reset with its own stream of
+SeedSequence(seed) (episode_seed), so sets of different seeds share no episode. Prints the
 success rate; --render N writes GIFs of the first N demos next to the set (needs MUJOCO_GL=egl
 or osmesa on a machine without a display).
 """
@@ -25,7 +26,14 @@ from demos.scripted import DEFAULT_QUALITY, Quality, make_demonstrator
 from torchrl_demo.data.demos import save_demo_set
 from torchrl_demo.envs import FETCH_TASKS
 from torchrl_demo.envs.sim_state import get_sim_state
-from torchrl_demo.trainers import save_gif
+from torchrl_demo.trainers import SeedTree, save_gif
+
+
+def episode_seed(seed: int, attempt: int) -> int:
+    """The reset seed of attempt ``attempt`` of a demo set with ``--seed seed``: the ``demos``
+    stream of :class:`~torchrl_demo.trainers.SeedTree` (``seed + attempt`` made the sets of
+    neighbouring seeds share all but one episode)."""
+    return SeedTree(seed).int_seed("demos", 0, attempt)
 
 
 def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[TensorDict, list]:
@@ -101,7 +109,7 @@ def collect(
     max_attempts = max_attempts or (episodes * 20 if only_success else episodes)
     bar = tqdm.tqdm(total=episodes, desc=f"demos {task}", disable=not progress)
     while len(kept) < episodes and attempts < max_attempts:
-        td, frames = record_episode(env, demonstrator, seed + attempts, render=len(videos) < render)
+        td, frames = record_episode(env, demonstrator, episode_seed(seed, attempts), render=len(videos) < render)
         attempts += 1
         success = bool(td["next", "is_success"][-1] > 0)
         successes += success

@@ -180,8 +180,8 @@ DEMONSTRATORS = {
 }
 
 
-# Default quality per task: imperfect like the paper's VR demos. Success of 100 demos (seeds
-# 0..99), measured with demos/collect.py: Reach 1.00, Push ~0.73, PickAndPlace ~0.82, Slide ~0.06
+# Default quality per task: imperfect like the paper's VR demos. Success of 100 demos (--seed
+# 0), measured with demos/collect.py: Reach 1.00, Push ~0.73, PickAndPlace ~0.87, Slide ~0.04
 # (exact figures per release in demos/README.md).
 DEFAULT_QUALITY = {
     "FetchReach-v4": Quality(action_noise=0.1, hesitation=0.05),

@@ -12,12 +12,12 @@ from torchrl_demo.envs.sim_state import get_sim_state, set_sim_state
 
 pytestmark = pytest.mark.mujoco
 
-# Success of 100 default-quality demos, seeds 0..99 (demos/README.md).
-DOCUMENTED = {"FetchReach-v4": 1.00, "FetchPush-v4": 0.73, "FetchPickAndPlace-v4": 0.82, "FetchSlide-v4": 0.06}
+# Success of 100 default-quality demos, --seed 0 (demos/README.md).
+DOCUMENTED = {"FetchReach-v4": 1.00, "FetchPush-v4": 0.73, "FetchPickAndPlace-v4": 0.87, "FetchSlide-v4": 0.04}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", FETCH_TASKS)
+@pytest.mark.parametrize("task", sorted(DOCUMENTED))
 def test_default_quality_success_rates(task):
     episodes, stats, _ = collect(task, 100, quality=DEFAULT_QUALITY[task], seed=0, progress=False)
     rate = float(episodes["next", "is_success"][:, -1].mean())

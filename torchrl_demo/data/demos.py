@@ -248,18 +248,22 @@ def make_demo_buffer(
     batch_size: int,
     strategy: str = "future",
     k: float = 4,
+    generator: torch.Generator | None = None,
 ) -> TensorDictReplayBuffer:
     """A buffer holding exactly the demo transitions, relabelled by a :class:`HERSampler`.
 
     ``episodes`` is ``[num_episodes, T]`` (as loaded) or flat whole episodes. Rows get
     ``is_demo = True``. The storage has exactly the demos' size and the buffer is filled once;
-    agent data goes to its own buffer, so demos are never overwritten.
+    agent data goes to its own buffer, so demos are never overwritten. ``generator``: the
+    ``torch.Generator`` of its sampling and relabelling (None: torch's global one).
     """
     flat = episodes.reshape(-1) if episodes.ndim == 2 else episodes
     flat = flat.select(*REQUIRED_KEYS).clone()  # simulator states are for resets, not for replay
     flat.set(IS_DEMO_KEY, torch.ones(flat.shape[0], dtype=torch.bool))
     sampler = HERSampler(reward_fn, strategy=strategy, k=k)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(flat.shape[0]), sampler=sampler, batch_size=batch_size)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(flat.shape[0]), sampler=sampler, batch_size=batch_size, generator=generator
+    )
     buffer.extend(flat)
     return buffer
 

@@ -32,6 +32,8 @@ class GoalExploration(TensorDictModuleBase):
         noise_scale: std (gaussian) or half-width (uniform) as a fraction of ``max_u``.
         random_eps: probability of a uniformly random action.
         action_key: the action entry.
+        generator: the ``torch.Generator`` of the noise and random actions (a run's own stream,
+            :meth:`~torchrl_demo.trainers.SeedTree.generator`); None: torch's global generator.
     """
 
     def __init__(
@@ -43,6 +45,7 @@ class GoalExploration(TensorDictModuleBase):
         noise_scale: float = 0.2,
         random_eps: float = 0.3,
         action_key: NestedKey = "action",
+        generator: torch.Generator | None = None,
     ):
         super().__init__()
         if noise not in NOISE_TYPES:
@@ -53,6 +56,7 @@ class GoalExploration(TensorDictModuleBase):
             raise ValueError(f"GoalExploration: noise_scale must be >= 0, got {noise_scale!r}.")
         self.noise, self.noise_scale, self.random_eps = noise, float(noise_scale), float(random_eps)
         self.action_key = action_key
+        self.generator = generator
         self.in_keys = [action_key]
         self.out_keys = [action_key]
         low = torch.as_tensor(action_low, dtype=torch.float32)
@@ -62,13 +66,14 @@ class GoalExploration(TensorDictModuleBase):
 
     def explore(self, action: torch.Tensor) -> torch.Tensor:
         half = (self.high - self.low) / 2
+        shape, dev, g = action.shape, action.device, self.generator
         if self.noise == "gaussian":
-            noise = torch.randn_like(action) * self.noise_scale
+            noise = torch.randn(shape, device=dev, generator=g) * self.noise_scale
         else:
-            noise = (torch.rand_like(action) * 2 - 1) * self.noise_scale
+            noise = (torch.rand(shape, device=dev, generator=g) * 2 - 1) * self.noise_scale
         action = torch.maximum(torch.minimum(action + noise * half, self.high), self.low)
-        random_action = self.low + torch.rand_like(action) * (self.high - self.low)
-        pick = torch.rand(action.shape[:-1] + (1,), device=action.device) < self.random_eps
+        random_action = self.low + torch.rand(shape, device=dev, generator=g) * (self.high - self.low)
+        pick = torch.rand(shape[:-1] + (1,), device=dev, generator=g) < self.random_eps
         return torch.where(pick, random_action, action)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
