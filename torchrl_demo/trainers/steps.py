@@ -24,6 +24,7 @@ __all__ = [
     "DDPGOptimizers",
     "evaluate",
     "final_step_success",
+    "find_training_state",
     "load_actor",
     "load_checkpoint",
     "load_training_state",
@@ -262,20 +263,26 @@ def save_training_state(
     return cur
 
 
+def find_training_state(directory: str | Path, *, with_buffer: bool = True) -> Path:
+    """The state directory :func:`load_training_state` restores from: ``directory/state``, or
+    ``state.old`` if the run was killed between the two renames of :func:`save_training_state`.
+    Its ``checkpoint.pt`` tells the epoch before anything is built (``read_checkpoint``)."""
+    directory = Path(directory)
+    for name in ("state", "state.old"):
+        state = directory / name
+        if (state / "checkpoint.pt").exists() and (not with_buffer or (state / "buffer").exists()):
+            return state
+    raise FileNotFoundError(
+        f"load_training_state: no resumable state in {directory} (expected {directory / 'state'} with "
+        "checkpoint.pt and buffer/, written by save_training_state)."
+    )
+
+
 def load_training_state(
     directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer | None
 ) -> dict[str, Any]:
     """Restores what :func:`save_training_state` wrote; returns its ``extra``."""
-    directory = Path(directory)
-    for name in ("state", "state.old"):
-        state = directory / name
-        if (state / "checkpoint.pt").exists() and (buffer is None or (state / "buffer").exists()):
-            break
-    else:
-        raise FileNotFoundError(
-            f"load_training_state: no resumable state in {directory} (expected {directory / 'state'} with "
-            "checkpoint.pt and buffer/, written by save_training_state)."
-        )
+    state = find_training_state(directory, with_buffer=buffer is not None)
     extra = load_checkpoint(state / "checkpoint.pt", loss=loss, optim=optim)
     if buffer is not None:
         buffer.loads(state / "buffer")
