@@ -1,13 +1,23 @@
-"""Evaluates a checkpoint of the recipe on fresh episodes (an unbiased success rate).
+"""Re-evaluates saved policies of the recipe on a fixed set of fresh tasks (unbiased success rates).
 
-    python -m recipes.evaluate runs/<run_id>/best.pt --episodes 200 [--seed 0] [--log-to-run]
+    python -m recipes.evaluate runs/<run_id>/checkpoint.pt runs/<other>/best.pt --episodes 200
+    python -m recipes.evaluate --run <run_id> [--run <run_id> ...] --log-to-run   # final and best of runs
+    python -m recipes.evaluate --run <run_id> --tasks select                      # the selection set
 
 The per-epoch evaluations of a run are few episodes each, and a run's "best" epoch is the
-maximum of noisy numbers; this re-measures a saved policy on episodes none of them used (env
-seed 10_000_000 + seed). The task and network sizes are read from the checkpoint's config.
-With ``--log-to-run``, the result is logged to the checkpoint's MLflow run (the run id is the
-checkpoint's directory name) as ``reeval_<file stem>/success_rate`` and ``.../episodes``, e.g.
-``reeval_best/success_rate``, at the checkpoint's epoch.
+maximum of noisy numbers; this re-measures a saved policy on tasks none of them used.
+``--tasks eval`` (default) is one fixed set of tasks shared by every method and seed
+(``torchrl_demo.trainers.EVAL_TASKS``: a paired comparison, as long as ``--num-envs`` is the same);
+``--tasks select`` is a second, disjoint set (``SELECTION_TASKS``) for choosing among configurations
+(a BC sweep), so that a choice is never made on the reported episodes. The task, network sizes and
+episode length are read from the checkpoint's config. ``--parallel`` steps the copies in worker
+processes. This command only reads checkpoints (written atomically by the recipe), so it can run in a
+separate process while the run is still training.
+
+With ``--log-to-run``, each result is logged to the checkpoint's MLflow run (the run id is the
+checkpoint's directory name) as ``reeval/<final|best>/success_rate``, ``.../episodes`` (``reselect/...``
+for the selection set), at the checkpoint's env step (its update count for offline runs):
+``recipes.report`` reads them.
 """
 
 from __future__ import annotations
@@ -16,18 +26,29 @@ import argparse
 import os
 from pathlib import Path
 
+from recipes.stats import wilson_interval
 from recipes.tracking import DEFAULT_TRACKING_URI
 from recipes.train import make_networks
 from torchrl_demo.envs import make_fetch_env
 from torchrl_demo.objectives import GoalDDPGLoss
-from torchrl_demo.trainers import evaluate, read_checkpoint
+from torchrl_demo.trainers import EVAL_TASKS, SELECTION_TASKS, evaluate, read_checkpoint
 
-EVAL_SEED_OFFSET = 10_000_000
+TASK_SETS = {"eval": EVAL_TASKS, "select": SELECTION_TASKS}
+PREFIXES = {"eval": "reeval", "select": "reselect"}
+# checkpoint file stem -> the name its results are logged under
+NAMES = {"checkpoint": "final", "best": "best"}
 
 
-def evaluate_checkpoint(path: str | Path, episodes: int, *, seed: int = 0, num_envs: int = 10) -> dict:
-    """``{"success_rate", "return", "episodes", "task", "epoch", "env_steps"}`` of the policy in ``path``."""
+def evaluate_checkpoint(
+    path: str | Path, episodes: int, *, tasks: str = "eval", num_envs: int = 10, parallel: bool = False
+) -> dict:
+    """``{"success_rate", "return", "episodes", "interval", "tasks", "task", "epoch", "env_steps",
+    "updates"}`` of the policy in ``path`` on the fixed task set ``tasks`` (``"eval"`` or ``"select"``)."""
     path = Path(path)
+    if tasks not in TASK_SETS:
+        raise ValueError(f"evaluate: tasks must be one of {sorted(TASK_SETS)}, got {tasks!r}.")
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"evaluate: episodes and num_envs must be >= 1, got {episodes}, {num_envs}.")
     if not path.exists():
         raise FileNotFoundError(f"evaluate: no checkpoint at {path}.")
     state = read_checkpoint(path)
@@ -36,7 +57,8 @@ def evaluate_checkpoint(path: str | Path, episodes: int, *, seed: int = 0, num_e
     if not isinstance(config, dict) or "env.task" not in config:
         raise ValueError(f"evaluate: {path} has no recipe config in 'extra' (was it written by recipes.train?).")
     task = config["env.task"]
-    env = make_fetch_env(task, num_envs=num_envs, seed=EVAL_SEED_OFFSET + seed)
+    seeds = TASK_SETS[tasks].env_seeds("eval_env", num_envs)
+    env = make_fetch_env(task, num_envs=num_envs, parallel=parallel, seed=seeds)
     try:
         policy, actor, critic = make_networks(
             env, hidden=tuple(config["agent.hidden"]), norm_eps=config["agent.norm_eps"],
@@ -49,31 +71,68 @@ def evaluate_checkpoint(path: str | Path, episodes: int, *, seed: int = 0, num_e
         result = evaluate(env, policy, episodes, config["env.max_episode_steps"])
     finally:
         env.close()
-    return {**result, "task": task, "epoch": extra.get("epoch"), "env_steps": extra.get("env_steps")}
+    successes = round(result["success_rate"] * result["episodes"])
+    return {
+        **result, "interval": wilson_interval(successes, result["episodes"]), "tasks": tasks, "task": task,
+        "epoch": extra.get("epoch"), "env_steps": extra.get("env_steps"), "updates": extra.get("updates"),
+        "offline": config.get("train.collect") is False,
+    }
 
 
-def main(argv: list[str] | None = None) -> dict:
+def log_result(client, run_id: str, name: str, result: dict) -> None:
+    """Logs ``result`` to ``run_id`` under ``<reeval|reselect>/<name>/`` at the checkpoint's step."""
+    prefix = f"{PREFIXES[result['tasks']]}/{name}"
+    step = (result["updates"] if result["offline"] else result["env_steps"]) or 0
+    for key in ("success_rate", "episodes"):
+        client.log_metric(run_id, f"{prefix}/{key}", float(result[key]), step=int(step))
+
+
+def checkpoints_of(run_ids: list[str], out_dir: str | Path) -> list[Path]:
+    """The final and best checkpoints of each run in ``out_dir`` (an error naming what is missing)."""
+    paths = []
+    for run_id in run_ids:
+        run_dir = Path(out_dir) / run_id
+        found = [run_dir / f"{stem}.pt" for stem in NAMES if (run_dir / f"{stem}.pt").exists()]
+        if not found:
+            raise FileNotFoundError(f"evaluate --run {run_id}: no checkpoint.pt or best.pt in {run_dir} (--out-dir?).")
+        paths += found
+    return paths
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoint")
+    parser.add_argument("checkpoints", nargs="*", help="checkpoint files (runs/<run_id>/checkpoint.pt or best.pt)")
+    parser.add_argument("--run", action="append", default=[], help="a run id: its checkpoint.pt and best.pt (repeatable)")
+    parser.add_argument("--out-dir", default="runs", help="where the runs' directories are (the recipe's --log.out-dir)")
     parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--num-envs", type=int, default=10)
-    parser.add_argument("--log-to-run", action="store_true", help="log the result to the checkpoint's MLflow run")
+    parser.add_argument("--tasks", choices=sorted(TASK_SETS), default="eval",
+                        help="eval: the fixed tasks the report uses; select: a disjoint set for choosing configurations")
+    parser.add_argument("--num-envs", type=int, default=10, help="copies stepped together (the task set depends on it)")
+    parser.add_argument("--parallel", action="store_true", help="step the copies in worker processes")
+    parser.add_argument("--log-to-run", action="store_true", help="log each result to its checkpoint's MLflow run")
     parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI))
     args = parser.parse_args(argv)
-    out = evaluate_checkpoint(args.checkpoint, args.episodes, seed=args.seed, num_envs=args.num_envs)
-    print(
-        f"{args.checkpoint}: {out['task']} success rate {out['success_rate']:.3f} over {out['episodes']} episodes "
-        f"(epoch {out['epoch']}, {out['env_steps']} env steps)"
-    )
+    paths = [Path(p) for p in args.checkpoints] + checkpoints_of(args.run, args.out_dir)
+    if not paths:
+        parser.error("give checkpoint files or --run RUN_ID")
+    client = None
     if args.log_to_run:
         import mlflow
 
-        path = Path(args.checkpoint).resolve()
         client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
-        for key in ("success_rate", "episodes"):
-            client.log_metric(path.parent.name, f"reeval_{path.stem}/{key}", out[key], step=out["epoch"] or 0)
-    return out
+    results = []
+    for path in paths:
+        out = evaluate_checkpoint(path, args.episodes, tasks=args.tasks, num_envs=args.num_envs, parallel=args.parallel)
+        lo, hi = out["interval"]
+        print(
+            f"{path}: {out['task']} success rate {out['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {out['episodes']} "
+            f"episodes of the {args.tasks} tasks (epoch {out['epoch']}, {out['env_steps']} env steps)"
+        )
+        if client is not None:
+            stem = path.resolve().stem
+            log_result(client, path.resolve().parent.name, NAMES.get(stem, stem), out)
+        results.append({**out, "path": str(path)})
+    return results
 
 
 if __name__ == "__main__":

@@ -1,17 +1,33 @@
-"""Paper-style report from MLflow (not from log files).
+"""Paper-style report from MLflow: re-evaluated final policies with intervals, smoothed curves.
 
     python -m recipes.report [--tracking-uri sqlite:///mlflow.db] [--out docs/report] [--group NAME]
+                             [--evaluate-missing [--out-dir runs] [--episodes 200]]
 
 Reads every finished run that has ``method`` and ``task`` tags, and writes to ``--out``:
 
-- ``report.md``: a table of the median over seeds of each run's best ``eval/success_rate`` per
-  method (rows) and task (columns), with the number of seeds and the median env steps to the
-  first evaluation >= 0.9;
-- ``<task>.png``: success vs env steps per method, the median over seeds as a line and each seed
-  drawn lightly.
+- ``report.md``: per task, one row per method with
+  * **final**: the median over seeds of each run's *final* policy re-evaluated on the fixed
+    evaluation tasks (``recipes.evaluate``: ``reeval/final/success_rate``, the same tasks for every
+    method and seed), and its 95 % interval (two-level bootstrap over seeds and episodes,
+    ``recipes.stats``) — the headline;
+  * **best.pt**: the same for the checkpoint of each run's best epoch, labelled separately (the
+    choice of that epoch used the run's noisy per-epoch evaluations);
+  * **steps to 0.5 / 0.8 / 0.9**: median over seeds of the first env step where the *smoothed*
+    per-epoch evaluation curve (pooled over at least ``--smooth-episodes`` episodes, the same for
+    every method whatever its evaluation size) reaches the threshold, with how many seeds did;
+  * **best epoch (noisy)**: the median of each run's best per-epoch evaluation, kept for
+    reference, not the headline.
+  ``--evaluate-missing`` re-evaluates the final/best checkpoints of runs that have no
+  ``reeval/...`` metrics yet (local ``--out-dir/<run_id>/`` or the run's MLflow artifacts) and logs
+  them, so a report never silently falls back to noisy numbers: a run without a re-evaluation
+  shows ``n/a``.
+- ``<task>.png``: success vs env steps per method, the median over seeds bold (runs that ended
+  early carry their last value, so they are not dropped) and each seed drawn lightly.
 
-Offline runs (``train.collect=False``, the ``bc`` method) use no env steps: per seed, the best
-run of a sweep counts (the paper reports its best BC policy), drawn as a dashed level.
+Offline runs (``train.collect=False``, the ``bc`` method) use no env steps. Of a sweep, the
+configuration kept per seed is chosen on the *selection* tasks (``reselect/final/success_rate``,
+disjoint from the reported evaluation tasks; ``recipes.evaluate --tasks select``), and its final
+policy is reported on the evaluation tasks; it is drawn as a dashed level.
 
 The files are also logged as artifacts of a run named ``report`` in the experiment ``reports``.
 """
@@ -21,6 +37,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 
@@ -30,13 +47,32 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import mlflow  # noqa: E402
 
+from recipes.stats import bootstrap_median_interval  # noqa: E402
 from recipes.tracking import DEFAULT_TRACKING_URI  # noqa: E402
 
 KEY = "eval/success_rate"
+THRESHOLDS = (0.5, 0.8, 0.9)
+
+
+def _latest(client, run_id: str, key: str) -> float | None:
+    history = client.get_metric_history(run_id, key)
+    return max(history, key=lambda m: (m.step, m.timestamp)).value if history else None
+
+
+def _reevals(client, run_id: str) -> dict:
+    """``{"final": (rate, episodes), "best": ..., "select_final": ...}`` of the re-evaluations logged."""
+    out = {}
+    for prefix, name, label in (("reeval", "final", "final"), ("reeval", "best", "best"),
+                                ("reselect", "final", "select_final")):
+        rate = _latest(client, run_id, f"{prefix}/{name}/success_rate")
+        episodes = _latest(client, run_id, f"{prefix}/{name}/episodes")
+        if rate is not None and episodes:
+            out[label] = (rate, int(episodes))
+    return out
 
 
 def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[tuple[str, str], list[dict]]:
-    """``{(method, task): [{"run_id", "seed", "steps", "values"}, ...]}`` of finished runs."""
+    """``{(method, task): [run, ...]}`` of finished runs (offline sweeps reduced to one run per seed)."""
     out: dict[tuple[str, str], list[dict]] = defaultdict(list)
     experiments = [e.experiment_id for e in client.search_experiments() if e.name != "reports"]
     if not experiments:
@@ -46,86 +82,153 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         if "method" not in tags or "task" not in tags or (group is not None and tags.get("group") != group):
             continue
         history = sorted(client.get_metric_history(run.info.run_id, KEY), key=lambda m: m.step)
-        if history:
-            out[(tags["method"], tags["task"])].append(
-                {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
-                 "offline": run.data.params.get("train.collect") == "False",
-                 "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
-                 "steps": [m.step for m in history], "values": [m.value for m in history]}
-            )
-    return {key: _best_offline_per_seed(rs) for key, rs in out.items()}
+        if not history:
+            continue
+        sizes = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "eval/episodes")}
+        out[(tags["method"], tags["task"])].append(
+            {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
+             "offline": run.data.params.get("train.collect") == "False",
+             "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
+             "steps": [m.step for m in history], "values": [m.value for m in history],
+             "eval_episodes": [int(sizes.get(m.step, 0)) for m in history],
+             "reeval": _reevals(client, run.info.run_id)}
+        )
+    return {key: _choose_offline_per_seed(rs) for key, rs in out.items()}
 
 
-def _best_offline_per_seed(runs: list[dict]) -> list[dict]:
-    """Online runs as they are; of offline runs, the best (by best success) per seed, with the sweep size."""
+def _choose_offline_per_seed(runs: list[dict]) -> list[dict]:
+    """Online runs as they are; of each seed's offline sweep, the run whose final policy is best on
+    the selection tasks (never on the reported ones), with the sweep size. A sweep with a run that
+    has no selection-set result cannot be chosen honestly: it is kept whole, marked unchosen."""
     online = [r for r in runs if not r["offline"]]
-    best: dict[str, dict] = {}
-    for r in (r for r in runs if r["offline"]):
-        n = best.get(r["seed"], {}).get("sweep", 0) + 1
-        if r["seed"] not in best or max(r["values"]) > max(best[r["seed"]]["values"]):
-            best[r["seed"]] = r
-        best[r["seed"]]["sweep"] = n
-    return online + list(best.values())
+    by_seed: dict[str, list[dict]] = defaultdict(list)
+    for r in runs:
+        if r["offline"]:
+            by_seed[r["seed"]].append(r)
+    chosen = []
+    for seed, sweep in by_seed.items():
+        if len(sweep) == 1:
+            chosen.append({**sweep[0], "sweep": 1})
+        elif all("select_final" in r["reeval"] for r in sweep):
+            best = max(sweep, key=lambda r: r["reeval"]["select_final"][0])
+            chosen.append({**best, "sweep": len(sweep)})
+        else:
+            chosen += [{**r, "sweep": len(sweep), "unchosen": True} for r in sweep]
+    return online + chosen
 
 
-def steps_to(values: list[float], steps: list[int], threshold: float = 0.9) -> int | None:
+def smoothed(values: list[float], episodes: list[int], min_episodes: int) -> list[float | None]:
+    """Per evaluation, the success pooled over the latest evaluations holding >= ``min_episodes``
+    episodes (None until there are that many): equal evaluation sizes for every method."""
+    out: list[float | None] = []
+    for i in range(len(values)):
+        total = succ = 0.0
+        for v, n in zip(reversed(values[: i + 1]), reversed(episodes[: i + 1])):
+            n = n or 1
+            total, succ = total + n, succ + v * n
+            if total >= min_episodes:
+                break
+        out.append(succ / total if total >= min_episodes else None)
+    return out
+
+
+def steps_to(values: list[float | None], steps: list[int], threshold: float = 0.9) -> int | None:
+    """The first step whose value reaches ``threshold`` (None if none does)."""
     # 1e-6: runs logged before success rates were float64 have 9/10 as 0.89999998
-    return next((s for s, v in zip(steps, values) if v >= threshold - 1e-6), None)
+    return next((s for s, v in zip(steps, values) if v is not None and v >= threshold - 1e-6), None)
 
 
 def median_curve(runs: list[dict]) -> tuple[list[int], list[float]]:
-    """Median over the runs that reached each step."""
-    by_step: dict[int, list[float]] = defaultdict(list)
-    for r in runs:
-        for s, v in zip(r["steps"], r["values"]):
-            by_step[s].append(v)
-    steps = sorted(by_step)
-    return steps, [statistics.median(by_step[s]) for s in steps]
+    """Median over runs at every step any run evaluated; a run counts from its first evaluation on,
+    and one that ended early carries its last value (it is not dropped from later medians)."""
+    steps = sorted({s for r in runs for s in r["steps"]})
+    med = []
+    for s in steps:
+        current = []
+        for r in runs:
+            seen = [v for rs, v in zip(r["steps"], r["values"]) if rs <= s]
+            if seen:
+                current.append(seen[-1])
+        med.append(statistics.median(current))
+    return steps, med
 
 
-def write_report(runs: dict[tuple[str, str], list[dict]], out: Path) -> list[Path]:
+def _headline(rs: list[dict], which: str) -> str:
+    have = [r["reeval"][which] for r in rs if which in r["reeval"]]
+    if not have:
+        return "n/a"
+    rates, episodes = [h[0] for h in have], [h[1] for h in have]
+    lo, hi = bootstrap_median_interval(rates, episodes)
+    missing = f", {len(rs) - len(have)} of {len(rs)} not re-evaluated" if len(have) < len(rs) else ""
+    return f"**{statistics.median(rates):.2f}** [{lo:.2f}, {hi:.2f}] ({min(episodes)}+ ep{missing})"
+
+
+def _steps_cell(rs: list[dict], min_episodes: int) -> str:
+    cells = []
+    for t in THRESHOLDS:
+        reach = [steps_to(smoothed(r["values"], r["eval_episodes"], min_episodes), r["steps"], t) for r in rs]
+        got = [s for s in reach if s is not None]
+        cells.append(f"{statistics.median(got):,.0f}" if len(got) == len(rs) else f"{len(got)}/{len(rs)}")
+    return " / ".join(cells)
+
+
+def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_episodes: int = 50) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     methods = sorted({m for m, _ in runs})
     tasks = sorted({t for _, t in runs})
     lines = [
         "# Results from MLflow",
         "",
-        f"Median over seeds of the best `{KEY}` of each run (seeds; median env steps to the first evaluation >= 0.9).",
-        "",
-        "| method | " + " | ".join(tasks) + " |",
-        "|---|" + "---|" * len(tasks),
+        "Per task and method: **final** = median over seeds of the final policy re-evaluated on the fixed "
+        "evaluation tasks (`recipes.evaluate`, the same tasks for every method), with a 95 % two-level "
+        "bootstrap interval; **best.pt** = the same for each run's best-epoch checkpoint (that epoch was "
+        "picked on noisy evaluations); **steps to 0.5 / 0.8 / 0.9** = median over seeds of the first env "
+        f"step where the per-epoch evaluation, pooled over >= {smooth_episodes} episodes, reaches it "
+        "(`k/n`: only k of n seeds did); **best epoch** = median of the best noisy per-epoch evaluation "
+        "(not a headline). Offline methods (bc): the sweep's configuration per seed is chosen on the "
+        "disjoint selection tasks.",
     ]
-    for method in methods:
-        cells = []
-        for task in tasks:
+    for task in tasks:
+        lines += ["", f"## {task}", "",
+                  "| method | seeds | final (re-evaluated) | best.pt (re-evaluated) | steps to 0.5 / 0.8 / 0.9 | best epoch (noisy) |",
+                  "|---|---|---|---|---|---|"]
+        sizes = {m: sorted({n for r in runs.get((m, task), []) for n in r["eval_episodes"]}) for m in methods}
+        for method in methods:
             rs = runs.get((method, task), [])
             if not rs:
-                cells.append("-")
                 continue
-            best = statistics.median(max(r["values"]) for r in rs)
+            noisy = statistics.median(max(r["values"]) for r in rs)
             if all(r["offline"] for r in rs):
                 sweep = max(r.get("sweep", 1) for r in rs)
-                cells.append(f"{best:.2f} ({len(rs)} seeds, best of {sweep} configs; offline, 0 env steps)")
-                continue
-            reach = [steps_to(r["values"], r["steps"]) for r in rs]
-            reached = [s for s in reach if s is not None]
-            to90 = f"{statistics.median(reached):,.0f}" if len(reached) == len(rs) else f"{len(reached)}/{len(rs)} reached"
-            cells.append(f"{best:.2f} ({len(rs)} seeds; {to90})")
-        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+                unchosen = any(r.get("unchosen") for r in rs)
+                note = " (sweep not chosen: no selection-set results)" if unchosen else ""
+                steps = f"offline, 0 env steps; best of {sweep} configs{note}"
+            else:
+                steps = _steps_cell(rs, smooth_episodes)
+            lines.append(f"| {method} | {len(rs)} | {_headline(rs, 'final')} | {_headline(rs, 'best')} | {steps} | {noisy:.2f} |")
+        varied = {m: s for m, s in sizes.items() if s}
+        if len({tuple(s) for s in varied.values()}) > 1:
+            lines += ["", "Per-epoch evaluation sizes differ between methods ("
+                      + ", ".join(f"{m}: {'/'.join(map(str, s))}" for m, s in varied.items())
+                      + " episodes); the smoothing pools the same number of episodes for all."]
     lines += [
         "",
-        "Runs (steps: env steps, or updates for offline runs; wall: MLflow start to end, including any pause "
-        "before a resume):",
+        "## Runs",
         "",
-        "| method | task | seed | run name | run id | steps | first >= 0.9 | best | final | wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "Steps: env steps, or updates for offline runs; wall: MLflow start to end (including any pause before a resume).",
+        "",
+        "| method | task | seed | run name | run id | steps | final (re-eval) | best.pt (re-eval) | best epoch | last epoch | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def cell(r, which):
+        return f"{r['reeval'][which][0]:.3f} ({r['reeval'][which][1]} ep)" if which in r["reeval"] else "n/a"
+
     for (method, task), rs in sorted(runs.items()):
         for r in sorted(rs, key=lambda r: str(r["seed"])):
-            first = steps_to(r["values"], r["steps"])
             lines.append(
                 f"| {method} | {task} | {r['seed']} | {r.get('name', '')} | `{r['run_id']}` | {r['steps'][-1]:,} | "
-                f"{'-' if first is None else f'{first:,}'} | {max(r['values']):.2f} | {r['values'][-1]:.2f} | "
+                f"{cell(r, 'final')} | {cell(r, 'best')} | {max(r['values']):.2f} | {r['values'][-1]:.2f} | "
                 f"{r.get('wall_s', 0):.0f} |"
             )
     files = [out / "report.md"]
@@ -137,15 +240,16 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path) -> list[Pat
                 continue
             color = f"C{i}"
             if all(r["offline"] for r in rs):
-                level = statistics.median(max(r["values"]) for r in rs)
-                ax.axhline(level, color=color, ls="--", lw=1.5, label=f"{method} (offline, best policy)")
+                finals = [r["reeval"]["final"][0] for r in rs if "final" in r["reeval"]]
+                if finals:
+                    ax.axhline(statistics.median(finals), color=color, ls="--", lw=1.5, label=f"{method} (offline, re-evaluated)")
                 continue
             for r in rs:
                 ax.plot(r["steps"], r["values"], color=color, alpha=0.25, lw=0.8)
             steps, med = median_curve(rs)
             ax.plot(steps, med, color=color, lw=2, label=f"{method} (median of {len(rs)})")
         ax.axhline(0.9, color="grey", lw=0.5)
-        ax.set(xlabel="env steps", ylabel="eval success rate", ylim=(-0.02, 1.02), title=task)
+        ax.set(xlabel="env steps", ylabel="eval success rate (per epoch)", ylim=(-0.02, 1.02), title=task)
         ax.legend(fontsize=7)
         fig.tight_layout()
         png = out / f"{task}.png"
@@ -157,22 +261,68 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path) -> list[Pat
     return files
 
 
+def evaluate_missing(client, runs: dict, *, out_dir: str | Path, episodes: int, tracking_uri: str) -> int:
+    """Re-evaluates (and logs) the final/best checkpoints of runs without re-evaluations, and, for
+    offline sweeps, their final policies on the selection tasks. Returns how many were evaluated."""
+    from recipes.evaluate import evaluate_checkpoint, log_result
+
+    done = 0
+    for rs in runs.values():
+        for r in rs:
+            wanted = [("checkpoint", "final", "eval"), ("best", "best", "eval")]
+            if r["offline"]:
+                wanted.append(("checkpoint", "final", "select"))
+            for stem, name, tasks in wanted:
+                label = name if tasks == "eval" else f"select_{name}"
+                if label in r["reeval"]:
+                    continue
+                path = _checkpoint_file(client, r["run_id"], stem, out_dir)
+                if path is None:
+                    continue
+                result = evaluate_checkpoint(path, episodes, tasks=tasks)
+                log_result(client, r["run_id"], name, result)
+                r["reeval"][label] = (result["success_rate"], result["episodes"])
+                done += 1
+    return done
+
+
+def _checkpoint_file(client, run_id: str, stem: str, out_dir: str | Path) -> Path | None:
+    local = Path(out_dir) / run_id / f"{stem}.pt"
+    if local.exists():
+        return local
+    try:
+        return Path(client.download_artifacts(run_id, f"checkpoints/{stem}.pt", tempfile.mkdtemp()))
+    except Exception:  # noqa: BLE001 - no such artifact: the run shows n/a
+        return None
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI))
     parser.add_argument("--out", default="docs/report")
     parser.add_argument("--group", default=None, help="only runs tagged with this group (--log.group)")
+    parser.add_argument("--evaluate-missing", action="store_true",
+                        help="re-evaluate (and log) the checkpoints of runs that have no re-evaluation yet")
+    parser.add_argument("--out-dir", default="runs", help="the runs' local directories (for --evaluate-missing)")
+    parser.add_argument("--episodes", type=int, default=200, help="episodes per re-evaluation (--evaluate-missing)")
+    parser.add_argument("--smooth-episodes", type=int, default=50,
+                        help="steps-to-threshold: pool per-epoch evaluations over at least this many episodes")
     args = parser.parse_args(argv)
     client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
     runs = collect_runs(client, args.group)
     if not runs:
         raise SystemExit(f"report: no finished runs with method/task tags in {args.tracking_uri}")
-    files = write_report(runs, Path(args.out))
-    mlflow.set_tracking_uri(args.tracking_uri)
-    mlflow.set_experiment("reports")
-    with mlflow.start_run(run_name="report"):
-        for f in files:
-            mlflow.log_artifact(str(f), artifact_path="report")
+    if args.evaluate_missing:
+        n = evaluate_missing(client, runs, out_dir=args.out_dir, episodes=args.episodes, tracking_uri=args.tracking_uri)
+        print(f"re-evaluated {n} checkpoints")
+        runs = collect_runs(client, args.group)  # offline choices may change with the new selection results
+    files = write_report(runs, Path(args.out), smooth_episodes=args.smooth_episodes)
+    exp = client.get_experiment_by_name("reports")
+    exp_id = exp.experiment_id if exp is not None else client.create_experiment("reports")
+    report_run = client.create_run(exp_id, run_name="report")
+    for f in files:
+        client.log_artifact(report_run.info.run_id, str(f), artifact_path="report")
+    client.set_terminated(report_run.info.run_id)
     print(f"wrote {', '.join(str(f) for f in files)}")
     return files
 

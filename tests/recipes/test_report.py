@@ -1,4 +1,4 @@
-"""The report reads MLflow and writes the paper-style table and figures."""
+"""The report reads MLflow and writes per-task tables of re-evaluated policies and figures."""
 
 import re
 
@@ -6,52 +6,98 @@ import mlflow
 import pytest
 
 from recipes.report import main as report_main
-from recipes.report import median_curve, steps_to
+from recipes.report import median_curve, smoothed, steps_to
+from recipes.stats import bootstrap_median_interval, wilson_interval
 
 
-def log_run(method, task, seed, values, group="g", offline=False):
-    with mlflow.start_run(run_name=f"{method}-{seed}"):
+def log_run(method, task, seed, values, *, group="g", offline=False, episodes=10, final=None, best=None, select=None):
+    """A finished run with per-epoch evaluations and (optionally) re-evaluations as recipes.evaluate logs them."""
+    with mlflow.start_run(run_name=f"{method}-{seed}") as run:
         mlflow.set_tags({"method": method, "task": task, "seed": seed, "group": group})
         mlflow.log_param("train.collect", not offline)
         for i, v in enumerate(values):
             mlflow.log_metric("eval/success_rate", v, step=(i + 1) * 1000)
+            mlflow.log_metric("eval/episodes", episodes, step=(i + 1) * 1000)
+        for prefix, name, result in (("reeval", "final", final), ("reeval", "best", best), ("reselect", "final", select)):
+            if result is not None:
+                mlflow.log_metric(f"{prefix}/{name}/success_rate", result[0], step=len(values) * 1000)
+                mlflow.log_metric(f"{prefix}/{name}/episodes", result[1], step=len(values) * 1000)
+    return run.info.run_id
 
 
-def test_report_table_and_figures(tmp_path):
+def row(text, method):
+    return next(line for line in text.splitlines() if line.startswith(f"| {method} | ") and "`" not in line)
+
+
+def test_report_tables_are_reevaluated_finals_with_intervals(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     mlflow.set_tracking_uri(uri)
     mlflow.set_experiment("FetchPush-v4")
-    log_run("ours", "FetchPush-v4", 0, [0.2, 0.9, 1.0])
-    log_run("ours", "FetchPush-v4", 1, [0.1, 0.5, 0.95])
-    log_run("ours", "FetchPush-v4", 2, [0.0, 0.3, 0.8])
-    log_run("her", "FetchPush-v4", 0, [0.0, 0.1, 0.2])
-    log_run("her", "FetchPush-v4", 1, [0.0, 0.0, 0.9], group="other")
-    # a BC sweep of three configs on seed 0 (offline): the best policy counts
-    log_run("bc", "FetchPush-v4", 0, [0.3, 0.4], offline=True)
-    log_run("bc", "FetchPush-v4", 0, [0.6, 0.5], offline=True)
-    log_run("bc", "FetchPush-v4", 0, [0.2, 0.1], offline=True)
+    noisy = [0.0, 0.9, 0.0, 0.0, 0.0, 0.9, 0.9, 0.9, 0.9, 0.9]  # one lucky early epoch, then learns
+    log_run("ours", "FetchPush-v4", 0, noisy, final=(0.90, 200), best=(0.93, 200))
+    log_run("ours", "FetchPush-v4", 1, noisy, final=(0.95, 200), best=(0.95, 200))
+    log_run("ours", "FetchPush-v4", 2, [0.0, 1.0, 0.2], final=(0.80, 200), best=(0.30, 200))  # ended early
+    log_run("her", "FetchPush-v4", 0, [0.0, 0.1, 0.2])  # never re-evaluated: n/a, not the noisy 0.2
+    log_run("her", "FetchPush-v4", 1, [0.0, 0.0, 0.9], group="other", final=(1.0, 200))
+    # a BC sweep of three configs on seed 0: chosen on the selection tasks (0.7), reported on the eval tasks
+    log_run("bc", "FetchPush-v4", 0, [0.3, 0.9], offline=True, final=(0.90, 200), select=(0.50, 200))
+    log_run("bc", "FetchPush-v4", 0, [0.6, 0.5], offline=True, final=(0.40, 200), select=(0.70, 200))
+    log_run("bc", "FetchPush-v4", 0, [0.2, 0.1], offline=True, final=(0.80, 200), select=(0.60, 200))
     files = report_main(["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--group", "g"])
     text = (tmp_path / "report" / "report.md").read_text()
-    # ours: best per seed 1.0, 0.95, 0.8 -> median 0.95; 2 of 3 seeds reached 0.9
-    assert "| ours | 0.95 (3 seeds; 2/3 reached) |" in text
-    assert "| her | 0.20 (1 seeds; 0/1 reached) |" in text  # the 'other' group is left out
-    assert "| bc | 0.60 (1 seeds, best of 3 configs; offline, 0 env steps) |" in text
-    # one row per counted run (seed 0 first reached 0.9 at 2,000; seed 2 never), one bc row (the sweep's best)
-    assert re.search(r"\| ours \| FetchPush-v4 \| 0 \| ours-0 \| `\w+` \| 3,000 \| 2,000 \| 1.00 \| 1.00 \|", text)
-    assert re.search(r"\| ours \| FetchPush-v4 \| 2 \| ours-2 \| `\w+` \| 3,000 \| - \| 0.80 \| 0.80 \|", text)
+    ours = row(text, "ours")
+    lo, hi = map(float, re.search(r"\*\*0\.90\*\* \[(\d\.\d+), (\d\.\d+)\] \(200\+ ep\)", ours).groups())
+    assert lo < 0.90 < hi and hi - lo < 0.3
+    assert "**0.93**" in ours  # best.pt separately
+    # smoothed over >= 50 episodes (5 epochs of 10): the lucky 0.9 at 2,000 does not count; seed 2 never gets there
+    assert "| 2/3 / 2/3 / 2/3 |" in ours
+    assert ours.endswith("| 0.90 |")  # best noisy epoch, median of 0.9, 0.9, 1.0
+    assert "| her | 1 | n/a | n/a |" in text  # the 'other' group is left out; no fallback to noisy numbers
+    bc = row(text, "bc")
+    assert "**0.40**" in bc and "best of 3 configs" in bc  # the selection-set choice, not the reported max 0.90
     assert text.count("| bc | FetchPush-v4 |") == 1
     assert (tmp_path / "report" / "FetchPush-v4.png").stat().st_size > 1000
     reports = mlflow.search_runs(experiment_names=["reports"])
     assert len(reports) == 1
-    assert sorted(a.path for a in mlflow.MlflowClient().list_artifacts(reports.run_id[0], "report")) == [
+    assert sorted(a.path for a in mlflow.MlflowClient(uri).list_artifacts(reports.run_id[0], "report")) == [
         "report/FetchPush-v4.png", "report/report.md"]
     assert len(files) == 2
 
 
-def test_curve_helpers():
-    assert steps_to([0.1, 0.9, 0.5], [10, 20, 30]) == 20 and steps_to([0.1], [10]) is None
-    runs = [{"steps": [1, 2], "values": [0.0, 1.0]}, {"steps": [1, 2], "values": [0.5, 0.5]}, {"steps": [1], "values": [1.0]}]
-    assert median_curve(runs) == ([1, 2], [0.5, 0.75])
+def test_smoothed_steps_to_threshold():
+    noisy = [0.0, 0.9, 0.0, 0.0, 0.0, 0.9, 0.9, 0.9, 0.9, 0.9]
+    steps = [(i + 1) * 1000 for i in range(10)]
+    assert steps_to(noisy, steps, 0.9) == 2000  # raw: the lucky epoch
+    s = smoothed(noisy, [10] * 10, 50)
+    assert s[:4] == [None] * 4 and s[4] == pytest.approx(0.18)
+    assert steps_to(s, steps, 0.5) == 8000 and steps_to(s, steps, 0.9) == 10000
+    # bigger evaluations need fewer epochs for the same pooled size: equal sizes for every method
+    assert smoothed(noisy, [50] * 10, 50) == noisy
+    assert steps_to([0.1], [10]) is None
+
+
+def test_median_curve_keeps_runs_that_ended_early():
+    runs = [{"steps": [1, 2, 3], "values": [0.0, 0.5, 1.0]}, {"steps": [1, 2, 3], "values": [0.0, 0.5, 0.6]},
+            {"steps": [1], "values": [1.0]}]  # stopped at step 1 with 1.0 (target reached)
+    # dropping the third run after step 1 would give median(1.0, 0.6) = 0.8 at step 3
+    assert median_curve(runs) == ([1, 2, 3], [0.0, 0.5, 1.0])
+    late = [{"steps": [2, 3], "values": [0.2, 0.4]}, {"steps": [1, 3], "values": [0.0, 0.8]}]
+    assert median_curve(late)[1] == pytest.approx([0.0, 0.1, 0.6])  # a run counts from its first evaluation
+
+
+def test_intervals():
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(0, 10)[1] == pytest.approx(0.2775, abs=1e-4)
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    with pytest.raises(ValueError, match="0 <= successes <= n"):
+        wilson_interval(11, 10)
+    few = bootstrap_median_interval([0.8, 0.9, 0.85], [20, 20, 20])
+    many = bootstrap_median_interval([0.8, 0.9, 0.85], [2000, 2000, 2000])
+    assert few == bootstrap_median_interval([0.8, 0.9, 0.85], [20, 20, 20])  # seeded
+    assert few[0] < many[0] <= 0.85 <= many[1] < few[1]  # wider with fewer episodes
+    assert many[0] >= 0.8 - 0.03 and many[1] <= 0.9 + 0.03  # with many episodes: the seeds' spread
+    assert bootstrap_median_interval([1.0, 1.0], [200, 200]) == (1.0, 1.0)
+    with pytest.raises(ValueError, match="one episode count per rate"):
+        bootstrap_median_interval([0.5], [10, 10])
 
 
 def test_empty_store_is_a_clear_error(tmp_path):

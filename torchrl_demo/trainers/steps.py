@@ -136,7 +136,8 @@ def update(
 def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[str, float]:
     """Deterministic episodes on ``env`` (batched: ``env.batch_size`` copies per round).
 
-    Success is ``is_success`` at the final step, as baselines' ``test/success_rate``.
+    Success is ``is_success`` at the final step, as baselines' ``test/success_rate``;
+    ``outcomes`` lists it per episode (copy-major within each round), for paired comparisons.
     """
     n_par = int(env.batch_size.numel()) if env.batch_size else 1
     rounds = -(-num_episodes // n_par)
@@ -152,6 +153,7 @@ def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[st
         "success_rate": float(success_t.mean()),
         "return": float(torch.cat(returns)[:num_episodes].mean()),
         "episodes": int(success_t.numel()),
+        "outcomes": success_t.tolist(),
     }
 
 
