@@ -41,7 +41,8 @@ def set_sim_state(env, state: np.ndarray, goal: np.ndarray) -> dict:
     """Restores a state recorded by :func:`get_sim_state` and its goal; returns the observation.
 
     Runs ``mj_forward`` so that derived quantities (site positions read by the observation) match
-    the restored state. The env's time limit counter is not touched: callers that start an
+    the restored state. A state of the wrong length, a goal whose shape is not the env's
+    ``desired_goal`` shape, or non-finite entries raise ``ValueError`` before MuJoCo sees them. The env's time limit counter is not touched: callers that start an
     episode from this state reset it themselves.
     """
     u = _unwrapped(env)
@@ -50,8 +51,14 @@ def set_sim_state(env, state: np.ndarray, goal: np.ndarray) -> dict:
     if state.shape != (expected,):
         raise ValueError(f"set_sim_state: state must have shape ({expected},) for this model, got {state.shape}.")
     goal = np.asarray(goal, dtype=np.float64)
-    if goal.shape != u.goal.shape:
-        raise ValueError(f"set_sim_state: goal must have shape {u.goal.shape}, got {goal.shape}.")
+    goal_shape = tuple(u.observation_space["desired_goal"].shape)
+    if goal.shape != goal_shape:
+        raise ValueError(f"set_sim_state: goal must have shape {goal_shape}, got {goal.shape}.")
+    # MuJoCo would accept non-finite values and only warn (or diverge) steps later
+    for name, value in (("state", state), ("goal", goal)):
+        if not np.isfinite(value).all():
+            bad = np.flatnonzero(~np.isfinite(value))
+            raise ValueError(f"set_sim_state: {name} has non-finite entries at indices {bad[:10].tolist()}.")
     mujoco.mj_setState(u.model, u.data, state, STATE_SPEC)
     u.goal = goal.copy()
     mujoco.mj_forward(u.model, u.data)
