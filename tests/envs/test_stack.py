@@ -439,3 +439,68 @@ def test_rendering_headless():
     if "NOGL" in out.stdout:
         pytest.skip(f"no headless OpenGL here (MUJOCO_GL={env['MUJOCO_GL']}): {out.stdout[-300:]}{out.stderr[-300:]}")
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+
+
+# ---- through the library's TorchRL env ----------------------------------------------------------
+
+
+def _fixed_policy(td):
+    return td.set("action", torch.tensor([0.5, -0.3, -0.2, 1.0]).expand(*td.batch_size, 4).clone())
+
+
+def test_make_fetch_env_batched_stack_task():
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
+
+    env = make_fetch_env("FetchStack3Step-v0", num_envs=2, seed=1)
+    assert isinstance(env, FetchEnv) and env.task == "FetchStack3Step-v0" and env.max_episode_steps == 100
+    check_env_specs(env)
+    assert env.observation_spec["observation"].shape == (2, 55)
+    assert env.observation_spec["desired_goal"].shape == (2, 9)
+    td = env.rollout(105, _fixed_policy, break_when_any_done=False)
+    trunc = td["next", "truncated"].squeeze(-1)
+    assert trunc[:, 99].all() and trunc.sum() == 2 and not td["next", "terminated"].any()
+    fn = fetch_reward_fn("FetchStack3Step-v0")
+    assert isinstance(fn, StackReward) and (fn.n_blocks, fn.kind, fn.threshold) == (3, "step", 0.05)
+    assert fn.reward_range == (-1.0, 2.0)
+    r = td["next", "reward"].squeeze(-1)
+    assert torch.equal(r, fn(td["next", "achieved_goal"], td["next", "desired_goal"]))
+    assert torch.equal(td["next", "is_success"], fn.success(td["next", "achieved_goal"], td["next", "desired_goal"]))
+    assert r.min() >= -1 and r.max() <= 2
+    gripper, blocks = split_stack_observation(td["observation"], 3)
+    assert torch.equal(blocks[..., 0:3].reshape(2, 105, 9), td["achieved_goal"])
+    sparse = fetch_reward_fn("FetchStack2-v0")
+    assert (sparse.n_blocks, sparse.kind, sparse.reward_range) == (2, "sparse", (0.0, 1.0))
+    env.close()
+
+
+def test_parallel_workers_build_the_stack_env_from_its_spec():
+    """Spawned workers never `import envs` themselves: the EnvSpec's entry point does it; they step
+    the same episodes as the in-process batch."""
+    from torchrl_demo.envs import make_fetch_env
+
+    local = make_fetch_env("FetchStack2-v0", num_envs=2, seed=[4, 5])
+    par = make_fetch_env("FetchStack2-v0", num_envs=2, parallel=True, seed=[4, 5])
+    try:
+        a = local.rollout(6, _fixed_policy, break_when_any_done=False)
+        b = par.rollout(6, _fixed_policy, break_when_any_done=False)
+        assert b.shape == (2, 6) and b["observation"].shape == (2, 6, 40)
+        for key in ("observation", "achieved_goal", "desired_goal"):
+            assert torch.equal(a[key], b[key]) and torch.equal(a["next", key], b["next", key]), key
+        assert not torch.equal(a["desired_goal"][0, 0], a["desired_goal"][1, 0])  # the copies differ
+    finally:
+        par.close()
+        local.close()
+
+
+def test_unregistered_stack_task_says_import_envs(monkeypatch):
+    from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
+
+    monkeypatch.delitem(gym.registry, "FetchStack2-v0")  # as in a process that never imported envs
+    for make in (lambda: make_fetch_env("FetchStack2-v0"), lambda: FetchEnv("FetchStack2-v0"),
+                 lambda: fetch_reward_fn("FetchStack2-v0"), lambda: make_fetch_env("FetchStack2-v0", parallel=True)):  # fmt: skip
+        with pytest.raises(RuntimeError, match=r"FetchStack2-v0 is not registered .* `import envs` first"):
+            make()
+    with pytest.raises(ValueError, match="FetchStack7-v0"):
+        make_fetch_env("FetchStack7-v0")

@@ -6,12 +6,20 @@ TorchRL bookkeeping per sub-env step on our 2-core machines, i.e. more than the 
 simulation itself (about 1-2 ms); a batched ``EnvBase`` pays that bookkeeping once per batch.
 For multi-process stepping, wrap unbatched copies in ``ParallelEnv`` (``make_fetch_env(...,
 parallel=True)``) or give them to a multi-worker collector.
+
+Besides gymnasium-robotics' tasks (:data:`FETCH_TASKS`) it runs the block-stacking tasks
+(:data:`~torchrl_demo.envs.stack_layout.STACK_TASKS`, ``FetchStack{N}-v0`` /
+``FetchStack{N}Step-v0``). Those are defined in the top-level ``envs`` package, which this
+library never imports: the user's ``import envs`` registers them with gymnasium, and worker
+processes get the registered ``gymnasium.EnvSpec`` (picklable; its entry point is the string
+``"envs.stack:FetchStackEnv"``), so that ``gym.make(spec)`` imports the definition there.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,7 +27,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, ParallelEnv
 
-from torchrl_demo.envs.rewards import SparseGoalReward
+from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
+from torchrl_demo.envs.stack_layout import STACK_TASKS
+
+if TYPE_CHECKING:
+    from gymnasium.envs.registration import EnvSpec
 
 __all__ = ["FETCH_TASKS", "FetchEnv", "make_fetch_env", "fetch_reward_fn", "register_fetch_envs"]
 
@@ -35,16 +47,35 @@ def register_fetch_envs() -> None:
     gym.register_envs(gymnasium_robotics)
 
 
-def _check_task(task: str) -> None:
-    if task not in FETCH_TASKS:
-        raise ValueError(f"Unknown Fetch task {task!r}; expected one of {FETCH_TASKS}.")
+def _check_task(task) -> str:
+    """The id of ``task`` (an id, or a ``gymnasium.EnvSpec`` of one); ``ValueError`` if unknown."""
+    task_id = getattr(task, "id", task)
+    if task_id not in FETCH_TASKS and task_id not in STACK_TASKS:
+        raise ValueError(
+            f"Unknown Fetch task {task_id!r}; expected one of {FETCH_TASKS} or a stacking task {STACK_TASKS} "
+            "(registered by `import envs`)."
+        )
+    return task_id
+
+
+def _stack_spec(task: str):
+    """The registered ``EnvSpec`` of a stacking task; a clear error where ``envs`` was not imported."""
+    import gymnasium as gym
+
+    if task not in gym.registry:
+        raise RuntimeError(
+            f"{task} is not registered with gymnasium in this process: `import envs` first (the stacking tasks "
+            "are defined in the top-level envs package, which torchrl_demo does not import)."
+        )
+    return gym.registry[task]
 
 
 class FetchEnv(EnvBase):
     """A gymnasium-robotics Fetch task as a TorchRL env, optionally batched in-process.
 
     Args:
-        task: one of :data:`FETCH_TASKS`.
+        task: one of :data:`FETCH_TASKS` or :data:`STACK_TASKS` (after ``import envs``), or the
+            ``gymnasium.EnvSpec`` of one (how worker processes get a stacking task).
 
     Keyword Args:
         num_envs: ``None`` for one unbatched env (batch size ``[]``), or ``n`` copies stepped in
@@ -56,28 +87,30 @@ class FetchEnv(EnvBase):
     Entries (float32; also under ``"next"``): ``observation``, ``achieved_goal``,
     ``desired_goal``, ``is_success`` (``info["is_success"]``); ``reward`` ``[..., 1]``;
     ``done``/``terminated``/``truncated`` ``[..., 1]``. Episodes are truncated by gymnasium's
-    ``TimeLimit`` (50 steps) and never terminated. ``set_seed(s)`` seeds copy ``i`` with ``s + i``
-    at its next reset; :meth:`seed_copies` gives each copy a seed of its own (independent streams,
+    ``TimeLimit`` (50 steps; ``50 * (N - 1)`` for ``FetchStack{N}``, N > 1) and never
+    terminated. ``set_seed(s)`` seeds copy ``i`` with ``s + i`` at its next reset; :meth:`seed_copies` gives each copy a seed of its own (independent streams,
     e.g. from :class:`~torchrl_demo.trainers.SeedTree`), as does ``seeds=[...]`` at construction. ``gym_envs`` gives the underlying gymnasium envs (``.unwrapped`` for
     ``compute_reward`` and the MuJoCo model/data).
     """
 
     def __init__(
         self,
-        task: str,
+        task: str | EnvSpec,
         *,
         num_envs: int | None = None,
         device: str | torch.device = "cpu",
         render_mode: str | None = None,
         seeds: Sequence[int] | None = None,
     ):
-        _check_task(task)
+        task_id = _check_task(task)
         if num_envs is not None and num_envs < 1:
             raise ValueError(f"FetchEnv: num_envs must be None or >= 1, got {num_envs}.")
         import gymnasium as gym
 
         register_fetch_envs()
-        self.task = task
+        if task_id in STACK_TASKS and isinstance(task, str):
+            task = _stack_spec(task)
+        self.task = task_id
         self._batched = num_envs is not None
         n = num_envs or 1
         super().__init__(device=device, batch_size=torch.Size([n]) if self._batched else torch.Size([]))
@@ -181,7 +214,7 @@ def make_fetch_env(
     """Builds a batched TorchRL env (batch size ``[num_envs]``) for a Fetch task.
 
     Args:
-        task: one of :data:`FETCH_TASKS`.
+        task: one of :data:`FETCH_TASKS` or :data:`STACK_TASKS` (after ``import envs``).
         num_envs: number of copies.
         parallel: step each copy in its own worker process (``ParallelEnv`` of unbatched
             :class:`FetchEnv`); otherwise one in-process :class:`FetchEnv` steps them in turn.
@@ -199,7 +232,8 @@ def make_fetch_env(
         if len(seeds) != num_envs:
             raise ValueError(f"make_fetch_env: got {len(seeds)} seeds for num_envs={num_envs}.")
     if parallel:
-        make = functools.partial(FetchEnv, task, device=device)
+        # stacking: the workers get the EnvSpec, whose entry point imports envs.stack there
+        make = functools.partial(FetchEnv, _stack_spec(task) if task in STACK_TASKS else task, device=device)
         kwargs = [{"seeds": [s]} for s in seeds] if seeds is not None else None  # one seed per worker's env
         env: EnvBase = ParallelEnv(num_envs, make, create_env_kwargs=kwargs, mp_start_method="spawn")
     else:
@@ -209,12 +243,21 @@ def make_fetch_env(
     return env
 
 
-def fetch_reward_fn(task: str) -> SparseGoalReward:
-    """The goal reward of a Fetch task (sparse, threshold from the env: 5 cm)."""
+def fetch_reward_fn(task: str) -> SparseGoalReward | StackReward:
+    """The goal reward of a task, equal to its env's ``compute_reward``: :class:`SparseGoalReward`
+    for gymnasium-robotics' tasks (threshold from the env: 5 cm), :class:`StackReward` (block
+    count, threshold and sparse/step kind from the env) for the stacking tasks."""
     _check_task(task)
     import gymnasium as gym
 
     register_fetch_envs()
+    if task in STACK_TASKS:
+        env = gym.make(_stack_spec(task))
+        try:
+            u = env.unwrapped
+            return StackReward(int(u.n_blocks), float(u.distance_threshold), kind=u.reward_type)
+        finally:
+            env.close()
     env = gym.make(task)
     try:
         if getattr(env.unwrapped, "reward_type", "sparse") != "sparse":
