@@ -313,3 +313,45 @@ def test_packed_storage_holds_the_same_data_and_works_with_her(tmp_path):
     rb2, _ = make_rb(capacity=64, storage_cls=PackedTensorStorage, batch_size=2048)
     rb2.loads(tmp_path / "rb")
     assert (rb2.storage.get(torch.arange(64)) == rb.storage.get(torch.arange(64))).all()
+
+
+# ---------------------------------------------------------------- reward_fn forms (issue 12, item 5)
+def test_torchrl_style_reward_fn_of_a_tensordict_gives_the_same_rewards():
+    reward = SparseGoalReward(0.05)
+    seen = {}
+
+    def reward_of_td(td):  # torchrl.data.HERReplayBuffer's form: the relabelled batch in, reward out
+        seen["goal"] = td["desired_goal"].clone()
+        return reward(td["next", "achieved_goal"], td["desired_goal"]).unsqueeze(-1)
+
+    batches = []
+    for fn in (reward, reward_of_td):
+        rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(200), sampler=HERSampler(fn), batch_size=2048,
+            generator=torch.Generator().manual_seed(0),
+        )
+        rb.extend(episodes([10] * 5))
+        batches.append(rb.sample())
+    a, b = batches
+    assert torch.equal(a["desired_goal"], b["desired_goal"]) and torch.equal(a["her_relabelled"], b["her_relabelled"])
+    assert torch.equal(a["next", "reward"], b["next", "reward"])
+    assert (a["next", "reward"] == 0).any() and (a["next", "reward"] == -1).any()
+    assert torch.equal(seen["goal"], b["desired_goal"]), "reward_fn(td) must see the relabelled goals"
+
+
+def test_reward_input_is_explicit_where_the_signature_does_not_tell():
+    reward = SparseGoalReward(0.05)
+
+    class TDReward(torch.nn.Module):  # nn.Module.__call__ takes (*args, **kwargs)
+        def forward(self, td):
+            return reward(td["next", "achieved_goal"], td["desired_goal"])
+
+    with pytest.raises(TypeError, match="reward_input"):
+        HERSampler(TDReward())
+    sampler = HERSampler(TDReward(), reward_input="tensordict")
+    out = sampler.sample_episodes(episodes([6, 9]), 512)
+    assert torch.equal(out["next", "reward"].squeeze(-1), reward(out["next", "achieved_goal"], out["desired_goal"]))
+    with pytest.raises(ValueError, match="reward_input"):
+        HERSampler(reward, reward_input="td")
+    assert HERSampler(lambda ag, g: reward(ag, g)).reward_input == "goals"
+    assert HERSampler(lambda td: reward(td["next", "achieved_goal"], td["desired_goal"])).reward_input == "tensordict"

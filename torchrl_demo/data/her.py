@@ -21,8 +21,10 @@ before any replay-buffer transform runs.
 
 from __future__ import annotations
 
+import inspect
 import json
 import threading
+import weakref
 from pathlib import Path
 from typing import Any, Callable
 
@@ -35,6 +37,14 @@ from torchrl.data.replay_buffers.storages import Storage
 __all__ = ["HERSampler", "episode_bounds", "her_goal_offsets", "HER_STRATEGIES"]
 
 HER_STRATEGIES = ("future", "final", "episode")
+REWARD_INPUTS = ("goals", "tensordict")
+_MASK_KEY = ("collector", "mask")  # valid steps of Collector(trajs_per_batch=k, traj_format="padded")
+_HOW_TO_WRITE = (
+    "Write whole episodes one after the other: Collector(env, policy, replay_buffer=rb, "
+    'replay_write_mode="trajectory") does, so do the batches of Collector(trajs_per_batch=k, '
+    'traj_format="cat"); by hand, rb.extend(td[n_envs, T].reshape(-1)) where every env\'s row ends '
+    "an episode."
+)
 
 
 def episode_bounds(done: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -45,12 +55,12 @@ def episode_bounds(done: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             rows; the last row must be ``True`` (complete episodes only).
 
     Returns:
-        ``(to_end, from_start)``, int64 tensors ``[n]``: for row ``i`` of an episode covering rows
-        ``a..b``, ``to_end[i] = b - i`` and ``from_start[i] = i - a``.
+        ``(to_end, from_start)``, int64 tensors ``[n]`` on ``done``'s device: for row ``i`` of an
+        episode covering rows ``a..b``, ``to_end[i] = b - i`` and ``from_start[i] = i - a``.
     """
     done = done.reshape(-1).bool()
     n = done.numel()
-    pos = torch.arange(n)
+    pos = torch.arange(n, device=done.device)
     ends = done.nonzero().squeeze(-1)
     which = torch.searchsorted(ends, pos)  # first end >= pos
     to_end = ends[which] - pos
@@ -73,12 +83,14 @@ def her_goal_offsets(
     ``"future"``, ``offset`` is uniform in ``{0, ..., to_end}``, i.e. ``ag(s_{t+1}) .. ag(s_T)``
     (baselines: ``t + 1 + floor(U * (T - t))`` on its ``ag`` array of length ``T + 1``).
 
+    Random numbers come from ``generator`` (on its own device) and are moved to ``to_end``'s.
+
     Returns:
-        ``(relabel, offset)``: bool ``[B]`` and int64 ``[B]``.
+        ``(relabel, offset)``: bool ``[B]`` and int64 ``[B]``, on ``to_end``'s device.
     """
     b = to_end.shape[0]
-    relabel = torch.rand(b, generator=generator) < relabel_prob
-    u = torch.rand(b, generator=generator)
+    relabel = _uniform(b, generator, to_end.device) < relabel_prob
+    u = _uniform(b, generator, to_end.device)
     if strategy == "future":
         offset = (u * (to_end + 1).to(u.dtype)).long().minimum(to_end)
     elif strategy == "final":
@@ -97,8 +109,8 @@ class HERSampler(Sampler):
     """Uniform transition sampler with hindsight goal relabelling.
 
     Use it as the ``sampler`` of any TorchRL replay buffer over a tensor storage
-    (:class:`~torchrl.data.LazyTensorStorage`, :class:`~torchrl.data.LazyMemmapStorage`) with the
-    default round-robin writer::
+    (:class:`~torchrl.data.LazyTensorStorage`, :class:`~torchrl.data.LazyMemmapStorage`,
+    :class:`~torchrl_demo.data.PackedTensorStorage`) with the default round-robin writer::
 
         rb = TensorDictReplayBuffer(
             storage=LazyTensorStorage(1_000_000),
@@ -108,19 +120,49 @@ class HERSampler(Sampler):
         rb.extend(episodes.reshape(-1))  # [n_envs, T] -> flat, whole episodes
         batch = rb.sample()  # desired goals, ("next", "reward") relabelled
 
-    Contract on writes: every ``extend`` holds whole episodes laid out one after the other (as
-    ``td[n_envs, T].reshape(-1)`` or ``Collector(..., trajs_per_batch=k)`` produce), so that its last
-    row has ``("next", "done") == True``. A write that does not end an episode raises at the next
-    ``sample`` (the episode layout is read lazily, once per written row).
+    Contract on writes: every ``extend`` holds whole episodes laid out one after the other, so
+    that its last row has ``("next", "done") == True``. TorchRL's
+    ``Collector(env, policy, replay_buffer=rb, replay_write_mode="trajectory")`` writes exactly
+    that (so does ``trajs_per_batch=k`` with a ``replay_buffer``); its default ``"rollout"`` mode
+    stores ``[T]`` slices of each env as multi-step items and is refused with an error naming
+    ``replay_write_mode="trajectory"``. Every row of a write is checked when the layout is read
+    (lazily, at the next ``sample``): the write must end an episode, and inside an episode
+    (``done`` False) ``("collector", "traj_ids")`` (where stored) must not change and
+    ``("next", "achieved_goal")`` of a row must equal ``achieved_goal`` of the next row (where
+    ``achieved_goal`` is stored). A write breaking this (an episode cut short in the middle of a
+    write, padded trajectories) raises ``ValueError`` naming the storage rows, at every
+    ``sample`` until those rows are overwritten: relabelling it would draw goals from another
+    episode.
+
+    Writes this sampler did not see (``storage.set`` or ``storage[i] = ...``, a second buffer
+    over the same storage, writer processes holding their own copy of the buffer, a storage
+    filled or ``loads``-ed before or behind the buffer): each storage write bumps the storage's
+    mutation counter (TorchRL >= 0.15), which is compared with the writes reported to
+    :meth:`extend`/:meth:`add`, as are the storage's length and last written index. On a
+    mismatch the layout is rebuilt from the stored rows at the next ``sample`` (done flags, traj
+    ids, goals, checked as above; a full storage is read as a ring starting after its newest
+    row). That costs one pass over the storage, as TorchRL's own trajectory index does after
+    unseen writes; with writer processes it happens once per batch of new data, not per sample.
+    Rows changed in place without a storage write (``storage._storage[...]``) are not seen.
 
     Relabelling happens when the batch is read from storage, before the buffer's transforms: the
     sampled ``desired_goal`` and ``("next", "desired_goal")`` are replaced for the relabelled rows,
     ``("next", "reward")`` is recomputed for every row, and a bool ``"her_relabelled"`` entry marks
     relabelled rows. ``("next", "is_success")``, if stored, keeps the original goal's value.
 
+    The layout, the sampled indices and the random draws live on the storage's device (a CUDA
+    storage is relabelled on the GPU); a buffer ``generator`` on another device is used on its
+    own device and its draws are moved.
+
     Args:
-        reward_fn: ``reward_fn(achieved_goal, desired_goal) -> reward[...]``, vectorised, e.g.
-            :class:`~torchrl_demo.envs.SparseGoalReward`.
+        reward_fn: the reward of a (relabelled) transition, vectorised, in one of two forms:
+            ``reward_fn(achieved_goal, desired_goal) -> reward[...]``, called with
+            ``("next", "achieved_goal")`` and the new goal (e.g.
+            :class:`~torchrl_demo.envs.SparseGoalReward`); or TorchRL ``HERReplayBuffer``'s
+            ``reward_fn(td) -> reward[..., 1] or [...]``, called with the whole sampled batch
+            after its goals were replaced (``td["desired_goal"]`` is the new goal; read
+            ``td["next", "achieved_goal"]`` for ``r_t = r(ag(s_{t+1}), g)``). Unlike
+            ``HERReplayBuffer``, the rows that keep their goal get their reward recomputed too.
 
     Keyword Args:
         strategy: ``"future"`` (default), ``"final"`` or ``"episode"``.
@@ -128,12 +170,17 @@ class HERSampler(Sampler):
             (``k=4`` -> 0.8). ``k=0`` disables relabelling (plain uniform replay).
         achieved_goal_key, desired_goal_key: goal entries (also read / written under ``"next"``).
         reward_key, done_key: where the reward is written and episode ends are read.
+        traj_key: per-row trajectory id, checked against the done flags where stored (``None``
+            to ignore it); TorchRL collectors write ``("collector", "traj_ids")``.
         relabelled_key: where the relabel mask is written (``None`` to skip it).
+        reward_input: ``"goals"`` or ``"tensordict"``, the form of ``reward_fn``; ``None``
+            (default) reads it from the signature (two required positional arguments: goals, one:
+            a tensordict) and raises ``TypeError`` where the signature does not tell.
     """
 
     def __init__(
         self,
-        reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        reward_fn: Callable[..., torch.Tensor],
         *,
         strategy: str = "future",
         k: float = 4,
@@ -141,7 +188,9 @@ class HERSampler(Sampler):
         desired_goal_key: NestedKey = "desired_goal",
         reward_key: NestedKey = ("next", "reward"),
         done_key: NestedKey = ("next", "done"),
+        traj_key: NestedKey | None = ("collector", "traj_ids"),
         relabelled_key: NestedKey | None = "her_relabelled",
+        reward_input: str | None = None,
     ):
         if strategy not in HER_STRATEGIES:
             raise ValueError(f"HERSampler: unknown strategy {strategy!r}; expected one of {HER_STRATEGIES}.")
@@ -150,6 +199,7 @@ class HERSampler(Sampler):
         if not callable(reward_fn):
             raise TypeError(f"HERSampler: reward_fn must be callable, got {type(reward_fn).__name__}.")
         self.reward_fn = reward_fn
+        self.reward_input = _reward_input(reward_fn, reward_input)
         self.strategy = strategy
         self.k = float(k)
         self.relabel_prob = 1.0 - 1.0 / (1.0 + self.k)
@@ -159,21 +209,29 @@ class HERSampler(Sampler):
         self.next_desired_goal_key = _next(desired_goal_key)
         self.reward_key = reward_key
         self.done_key = done_key
+        self.traj_key = traj_key
         self.relabelled_key = relabelled_key
         self._local = threading.local()
         self._empty()
+        self._revision = 0  # a new sampler expects a new storage: only the writes it is told of
 
     # ------------------------------------------------------------------ bookkeeping of writes
     def _empty(self):
         self._to_end: torch.Tensor | None = None  # [capacity] int64, rows to the episode's end
         self._from_start: torch.Tensor | None = None  # [capacity] int64, rows from its start
-        self._pending: list[torch.Tensor] = []  # written indices not yet read, in write order
+        self._pending: list = []  # write indices (tensors, or ints from add) not yet read, in order
+        # Write watermark: the layout matches the storage as it was at mutation count `_revision`
+        # with length `_len`, plus the pending writes. None: unknown, rebuild at the next sample.
+        self._revision: int | None = None
+        self._len = 0
+        self._storage_ref = None
 
     def add(self, index: int) -> None:
-        self._pending.append(torch.as_tensor([index], dtype=torch.long).reshape(-1))
+        self._pending.append(index)
 
     def extend(self, index: torch.Tensor) -> None:
-        index = torch.as_tensor(index)
+        if not isinstance(index, torch.Tensor):
+            index = torch.as_tensor(index)
         if index.ndim != 1:
             raise ValueError(
                 "HERSampler only supports 1-dimensional storages of flat transitions; got write "
@@ -182,14 +240,56 @@ class HERSampler(Sampler):
             )
         self._pending.append(index.long().clone())
 
+    def _unseen_writes(self, storage: Storage) -> bool:
+        """Whether the storage changed in ways the reported writes do not account for."""
+        if self._revision is None:
+            return True
+        if self._storage_ref is not None and self._storage_ref() is not storage:
+            return True
+        revision = getattr(storage, "_mutation_revision", None)  # one bump per storage write
+        if revision is not None and int(revision) != self._revision + len(self._pending):
+            return True
+        written = sum(_numel(p) for p in self._pending)
+        if len(storage) != min(storage.max_size, self._len + written):
+            return True
+        last = next((p for p in reversed(self._pending) if _numel(p)), None)
+        cursor = getattr(storage, "_last_cursor_index", None)  # last row of the last storage write
+        if last is not None and cursor is not None and int(cursor) != _last(last):
+            return True
+        return False
+
     def _update_layout(self, storage: Storage) -> None:
-        if not self._pending:
+        unseen = self._unseen_writes(storage)
+        if not unseen and not self._pending:
             return
-        capacity = storage.max_size
+        try:
+            if unseen:
+                self._rebuild(storage)
+            else:
+                self._apply_pending(storage)
+        except Exception:
+            # the stored rows are not a valid layout: check them again at the next sample
+            self._revision, self._pending = None, []
+            raise
+        self._pending = []
+        revision = getattr(storage, "_mutation_revision", None)
+        self._revision = 0 if revision is None else int(revision)
+        self._len = len(storage)
+        self._storage_ref = weakref.ref(storage)
+
+    def _layout_on(self, capacity: int, device: torch.device) -> None:
         if self._to_end is None or self._to_end.numel() != capacity:
-            self._to_end = torch.zeros(capacity, dtype=torch.long)
-            self._from_start = torch.zeros(capacity, dtype=torch.long)
-        pending, self._pending = self._pending, []
+            self._to_end = torch.zeros(capacity, dtype=torch.long, device=device)
+            self._from_start = torch.zeros(capacity, dtype=torch.long, device=device)
+        elif self._to_end.device != device:  # e.g. a state loaded on the CPU for a CUDA storage
+            self._to_end, self._from_start = self._to_end.to(device), self._from_start.to(device)
+
+    def _apply_pending(self, storage: Storage) -> None:
+        inner = _flat_rows(storage)
+        capacity = storage.max_size
+        device = inner.get(self.done_key).device
+        self._layout_on(capacity, device)
+        pending = [_as_index(p, device) for p in self._pending]
         # Round-robin writes: the last `capacity` written rows are exactly the storage content, so
         # rows written before them were overwritten. Drop them (a chunk keeps its surviving tail,
         # which still ends its episode).
@@ -212,33 +312,125 @@ class HERSampler(Sampler):
                     f"({idx[:8].tolist()}...). It needs the default round-robin writer, which keeps "
                     "each episode in consecutive slots."
                 )
-            first = int(idx[0])
-            contiguous = first + n <= capacity and int(idx[-1]) == first + n - 1
+            first, last = int(idx[0]), int(idx[-1])
+            contiguous = first + n <= capacity and last == first + n - 1
             rows = slice(first, first + n) if contiguous else idx  # a slice reads and writes faster
-            done = _read(storage, self.done_key, rows).reshape(n, -1).any(-1)
-            if not bool(done[-1]):
-                raise ValueError(
-                    f"HERSampler: the write of {n} transitions at storage indices "
-                    f"{int(idx[0])}..{int(idx[-1])} does not end an episode ({self.done_key!r} is "
-                    "False on its last row). Write whole episodes only, e.g. "
-                    "rb.extend(td[n_envs, T].reshape(-1)) with T a multiple of the episode length, "
-                    "or Collector(..., trajs_per_batch=k)."
+
+            def not_ended(n=n, first=first, last=last):
+                return (
+                    f"HERSampler: the write of {n} transitions at storage indices {first}..{last} "
+                    f"does not end an episode ({self.done_key!r} is False on its last row). "
+                    f"{_HOW_TO_WRITE} Collector(..., replay_buffer=rb) in its default "
+                    '"rollout" write mode cuts episodes wherever frames_per_batch ends: pass '
+                    'replay_write_mode="trajectory".'
                 )
+
+            to_end, from_start = self._episode_layout(inner, rows, n, lambda i, idx=idx: int(idx[i]), not_ended)
             # An old episode whose first rows were just overwritten keeps its tail: its future
             # goals are intact, and its start moves to the first surviving row.
-            after = (idx[-1] + 1) % capacity
+            after = (last + 1) % capacity
             if int(self._from_start[after]) > 0 and n < capacity:
                 tail = int(self._to_end[after]) + 1
-                self._from_start[(after + torch.arange(tail)) % capacity] = torch.arange(tail)
-            to_end, from_start = episode_bounds(done)
+                surviving = (after + torch.arange(tail, device=device)) % capacity
+                self._from_start[surviving] = torch.arange(tail, device=device)
             self._to_end[rows] = to_end
             self._from_start[rows] = from_start
+
+    def _rebuild(self, storage: Storage) -> None:
+        """The layout of every stored row, read from the storage (after writes not seen)."""
+        n, capacity = len(storage), storage.max_size
+        if n == 0:
+            self._to_end = self._from_start = None
+            return
+        inner = _flat_rows(storage)
+        device = inner.get(self.done_key).device
+        self._to_end = self._from_start = None
+        self._layout_on(capacity, device)
+        if n < capacity:  # round-robin fills rows 0..n-1 in order before wrapping
+            rows, newest = slice(0, n), n - 1
+            at = lambda i: i  # noqa: E731
+        else:  # full: a ring, oldest row right after the newest one
+            newest = getattr(storage, "_last_cursor_index", None)
+            if newest is None:  # unknown (e.g. after loads): any episode end will do as the seam
+                done = _read(inner, self.done_key, slice(0, capacity)).reshape(capacity, -1).any(-1)
+                ends = done.nonzero()
+                if ends.numel() == 0:
+                    raise ValueError(
+                        f"HERSampler: no stored row ends an episode ({self.done_key!r} is False on all "
+                        f"{capacity} rows). {_HOW_TO_WRITE}"
+                    )
+                newest = int(ends[-1])
+            newest = int(newest)
+            rows = (newest + 1 + torch.arange(capacity, device=device)) % capacity
+            at = lambda i: (newest + 1 + i) % capacity  # noqa: E731
+
+        def not_ended():
+            return (
+                f"HERSampler: storage row {newest} (the newest stored row) does not end an episode "
+                f"({self.done_key!r} is False): rows written to the storage without this sampler's "
+                f"extend must hold whole episodes too. {_HOW_TO_WRITE}"
+            )
+
+        to_end, from_start = self._episode_layout(inner, rows, n, at, not_ended)
+        self._to_end[rows] = to_end
+        self._from_start[rows] = from_start
+
+    def _episode_layout(self, source: TensorDictBase, rows, n: int, at: Callable[[int], int], not_ended,
+                        label: str = "storage rows") -> tuple[torch.Tensor, torch.Tensor]:
+        """Checks ``n`` rows, consecutive in write order, and returns their episode bounds.
+
+        The last row must end an episode; inside an episode (``done`` False on row ``i``) the trajectory
+        id must not change and ``ag(s_{t+1})`` of row ``i`` must be ``ag(s_t)`` of row ``i + 1``.
+        ``at(i)`` is the storage index of the ``i``-th row, for messages.
+        """
+        done = _read(source, self.done_key, rows).reshape(n, -1).any(-1)
+        if not bool(done[-1]):
+            raise ValueError(not_ended())
+        if n > 1:
+            inside = ~done[:-1]  # row i and row i + 1 belong to one episode
+            traj = _read_optional(source, self.traj_key, rows)
+            if traj is not None:
+                traj = traj.reshape(n, -1)
+                bad = inside & (traj[1:] != traj[:-1]).any(-1)
+                if bool(bad.any()):
+                    i = int(bad.nonzero()[0])
+                    raise ValueError(
+                        f"HERSampler: {self.traj_key!r} changes from {traj[i].tolist()[0]} to "
+                        f"{traj[i + 1].tolist()[0]} between {label} {at(i)} and {at(i + 1)} without a done "
+                        f"flag: an episode was cut short inside the write.{self._padding_hint(source, rows)} "
+                        f"{_HOW_TO_WRITE}"
+                    )
+            ag = _read_optional(source, self.achieved_goal_key, rows)
+            if ag is not None:
+                ag_next = _read(source, self.next_achieved_goal_key, rows)
+                bad = inside & (ag_next[:-1] != ag[1:]).reshape(n - 1, -1).any(-1)
+                if bool(bad.any()):
+                    i = int(bad.nonzero()[0])
+                    raise ValueError(
+                        f"HERSampler: the episode changes between {label} {at(i)} and {at(i + 1)} without a "
+                        f"done flag ({self.next_achieved_goal_key!r} of row {at(i)} is not "
+                        f"{self.achieved_goal_key!r} of row {at(i + 1)}): an episode cut short inside a write "
+                        f"(variable-length episodes of a batched env, flattened) or padding would give its "
+                        f"rows goals from another episode.{self._padding_hint(source, rows)} {_HOW_TO_WRITE}"
+                    )
+        return episode_bounds(done)
+
+    @staticmethod
+    def _padding_hint(source: TensorDictBase, rows) -> str:
+        mask = _read_optional(source, _MASK_KEY, rows)
+        if mask is None or bool(mask.all()):
+            return ""
+        return (
+            f" The rows hold padding ({_MASK_KEY!r} is False): Collector(trajs_per_batch=k) pads "
+            'trajectories by default (traj_format="padded"); write batch[batch["collector", "mask"]] or '
+            'use traj_format="cat".'
+        )
 
     # ------------------------------------------------------------------ sampling
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         self._update_layout(storage)
         n = len(storage)
-        if n == 0:
+        if n == 0 or self._to_end is None:
             raise RuntimeError("HERSampler: cannot sample from an empty storage.")
         if getattr(self._local, "pending", None) is not None:
             self._local.pending = None
@@ -248,7 +440,7 @@ class HERSampler(Sampler):
                 "ReplayBufferEnsemble does not). Sample each HER buffer with its own "
                 "(TensorDict)ReplayBuffer and concatenate the batches."
             )
-        index = torch.randint(n, (batch_size,), generator=self._rng)
+        index = _randint(n, batch_size, self._rng, self._to_end.device)
         relabel, goal_index = self._goal_rows(index, self._to_end, self._from_start, storage.max_size)
         self._local.pending = (relabel, _read(storage, self.next_achieved_goal_key, goal_index))
         return index, {}
@@ -278,16 +470,20 @@ class HERSampler(Sampler):
         """Sets the goal of rows where ``relabel`` is True to ``goals`` (``[B, goal_dim]``, one per
         row; unused where ``relabel`` is False) and recomputes every row's reward."""
         original = data.get(self.desired_goal_key)
-        goal = torch.where(relabel.unsqueeze(-1), goals.to(original.dtype), original)
+        relabel = relabel.to(original.device)
+        goal = torch.where(relabel.unsqueeze(-1), goals.to(original.device, original.dtype), original)
         data.set(self.desired_goal_key, goal)
         if data.get(self.next_desired_goal_key, None) is not None:
             data.set(self.next_desired_goal_key, goal)
-        reward = self.reward_fn(data.get(self.next_achieved_goal_key), goal)
+        if self.reward_input == "tensordict":
+            reward = self.reward_fn(data)
+        else:
+            reward = self.reward_fn(data.get(self.next_achieved_goal_key), goal)
         old = data.get(self.reward_key, None)
         if old is not None:
             reward = reward.reshape(old.shape).to(old.dtype)
         else:
-            reward = reward.unsqueeze(-1)
+            reward = reward.reshape(*data.batch_size, -1)
         data.set(self.reward_key, reward)
         if self.relabelled_key is not None:
             data.set(self.relabelled_key, relabel)
@@ -297,16 +493,19 @@ class HERSampler(Sampler):
         """Draws ``batch_size`` relabelled transitions from in-memory flat episodes (not a buffer).
 
         The same relabelling as :meth:`sample`, applied to ``episodes`` (shape ``[n]``, whole
-        episodes): baselines updates its normaliser from such a sample of each new batch.
+        episodes, checked row by row as a write is): baselines updates its normaliser from such a
+        sample of each new batch.
         """
         if episodes.ndim != 1:
             raise ValueError(f"sample_episodes expects flat episodes [n], got batch size {tuple(episodes.batch_size)}.")
-        done = episodes.get(self.done_key).reshape(episodes.shape[0], -1).any(-1)
-        if not bool(done[-1]):
-            raise ValueError(f"sample_episodes: the last row does not end an episode ({self.done_key!r} is False).")
-        to_end, from_start = episode_bounds(done)
-        index = torch.randint(episodes.shape[0], (batch_size,), generator=self._rng)
-        relabel, goal_index = self._goal_rows(index, to_end, from_start, episodes.shape[0])
+        n = episodes.shape[0]
+
+        def not_ended():
+            return f"sample_episodes: the last row does not end an episode ({self.done_key!r} is False). {_HOW_TO_WRITE}"
+
+        to_end, from_start = self._episode_layout(episodes, slice(0, n), n, lambda i: i, not_ended, label="rows")
+        index = _randint(n, batch_size, self._rng, to_end.device)
+        relabel, goal_index = self._goal_rows(index, to_end, from_start, n)
         goals = episodes.get(self.next_achieved_goal_key)[goal_index]
         return self.relabel(episodes[index], relabel, goals)
 
@@ -317,7 +516,9 @@ class HERSampler(Sampler):
             "k": self.k,
             "to_end": self._to_end,
             "from_start": self._from_start,
-            "pending": [p.clone() for p in self._pending],
+            "pending": [_as_index(p, None).clone() for p in self._pending],
+            "revision": self._revision,
+            "len": self._len,
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -329,6 +530,10 @@ class HERSampler(Sampler):
         self._to_end = None if state_dict["to_end"] is None else state_dict["to_end"].clone()
         self._from_start = None if state_dict["from_start"] is None else state_dict["from_start"].clone()
         self._pending = [torch.as_tensor(p).long() for p in state_dict["pending"]]
+        # States saved before the watermark existed have none: the layout is rebuilt from storage.
+        self._revision = state_dict.get("revision")
+        self._len = int(state_dict.get("len", 0))
+        self._storage_ref = None
 
     def dumps(self, path):
         path = Path(path)
@@ -340,7 +545,13 @@ class HERSampler(Sampler):
             "pending": torch.cat(state["pending"]) if state["pending"] else torch.zeros(0, dtype=torch.long),
         }
         torch.save(tensors, path / "her_sampler.pt")
-        meta = {"strategy": self.strategy, "k": self.k, "pending_sizes": [int(p.numel()) for p in state["pending"]]}
+        meta = {
+            "strategy": self.strategy,
+            "k": self.k,
+            "pending_sizes": [int(p.numel()) for p in state["pending"]],
+            "revision": state["revision"],
+            "len": state["len"],
+        }
         (path / "her_sampler.json").write_text(json.dumps(meta))
 
     def loads(self, path):
@@ -350,16 +561,18 @@ class HERSampler(Sampler):
             if not f.exists():
                 raise FileNotFoundError(f"HERSampler.loads: {f} is missing; was it written by HERSampler.dumps?")
         meta = json.loads(meta_file.read_text())
-        tensors = torch.load(tensor_file, weights_only=True)
+        tensors = torch.load(tensor_file, weights_only=True, map_location="cpu")  # moved to the storage's device
         pending = list(torch.split(tensors["pending"], meta["pending_sizes"])) if meta["pending_sizes"] else []
         self.load_state_dict(
             {"strategy": meta["strategy"], "k": meta["k"], "to_end": tensors["to_end"],
-             "from_start": tensors["from_start"], "pending": pending}
+             "from_start": tensors["from_start"], "pending": pending,
+             "revision": meta.get("revision"), "len": meta.get("len", 0)}
         )
 
     def __getstate__(self):
         state = super().__getstate__()
         state.pop("_local", None)
+        state["_storage_ref"] = None
         return state
 
     def __setstate__(self, state):
@@ -370,16 +583,95 @@ class HERSampler(Sampler):
         return f"{type(self).__name__}(strategy={self.strategy!r}, k={self.k}, reward_fn={self.reward_fn!r})"
 
 
+def _reward_input(reward_fn: Callable, given: str | None) -> str:
+    """``"goals"`` for ``reward_fn(achieved_goal, desired_goal)``, ``"tensordict"`` for ``reward_fn(td)``."""
+    if given is not None:
+        if given not in REWARD_INPUTS:
+            raise ValueError(f"HERSampler: reward_input must be one of {REWARD_INPUTS} (or None), got {given!r}.")
+        return given
+    try:
+        params = list(inspect.signature(reward_fn).parameters.values())
+    except (TypeError, ValueError):  # some builtins and C callables have no signature
+        params = None
+    if params is not None and not any(p.kind is p.VAR_POSITIONAL for p in params):
+        required = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]
+        if len(required) == 2:
+            return "goals"
+        if len(required) == 1:
+            return "tensordict"
+    raise TypeError(
+        f"HERSampler: cannot tell from the signature of {reward_fn!r} whether it is "
+        "reward_fn(achieved_goal, desired_goal) or reward_fn(td); pass reward_input='goals' or "
+        "reward_input='tensordict'."
+    )
+
+
 def _next(key: NestedKey) -> tuple:
     return ("next",) + ((key,) if isinstance(key, str) else tuple(key))
 
 
-def _read(storage: Storage, key: NestedKey, index: torch.Tensor | slice) -> torch.Tensor:
-    """Reads one entry at ``index`` without materialising the other entries of the rows."""
+def _numel(index) -> int:
+    return index.numel() if isinstance(index, torch.Tensor) else 1
+
+
+def _last(index) -> int:
+    return int(index[-1]) if isinstance(index, torch.Tensor) else int(index)
+
+
+def _as_index(index, device) -> torch.Tensor:
+    """A pending write's indices as a 1-d int64 tensor on ``device`` (None: where they are)."""
+    if isinstance(index, torch.Tensor):
+        return index.to(device) if device is not None else index
+    return torch.full((1,), int(index), dtype=torch.long, device=device)
+
+
+def _uniform(n: int, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+    if generator is None:
+        return torch.rand(n, device=device)
+    return torch.rand(n, generator=generator, device=generator.device).to(device)
+
+
+def _randint(high: int, n: int, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+    if generator is None:
+        return torch.randint(high, (n,), device=device)
+    return torch.randint(high, (n,), generator=generator, device=generator.device).to(device)
+
+
+def _flat_rows(storage: Storage) -> TensorDictBase:
+    """The storage's TensorDict of rows, which must be flat transitions."""
     inner = getattr(storage, "_storage", None)
+    if not isinstance(inner, TensorDictBase):
+        raise TypeError(
+            f"HERSampler needs a tensor storage (LazyTensorStorage, LazyMemmapStorage), got "
+            f"{type(storage).__name__}."
+        )
+    if inner.batch_dims != 1:
+        raise ValueError(
+            f"HERSampler: the storage holds multi-step items (storage batch size {list(inner.batch_size)}, "
+            f"each item a [{', '.join(map(str, inner.batch_size[1:]))}] slice), as "
+            "torchrl.collectors.Collector(env, policy, replay_buffer=rb) writes a batched env's rollout "
+            'in its default "rollout" write mode; episodes then run across items. HER relabels flat '
+            'transitions: pass replay_write_mode="trajectory" to the collector (complete episodes as '
+            "flat rows), or write whole episodes flattened yourself, rb.extend(td.reshape(-1)), to a "
+            "1-dimensional storage."
+        )
+    return inner
+
+
+def _read(source, key: NestedKey, index: torch.Tensor | slice) -> torch.Tensor:
+    """Reads one entry at ``index`` of a storage (or of its TensorDict) without materialising the
+    other entries of the rows."""
+    inner = source if isinstance(source, TensorDictBase) else getattr(source, "_storage", None)
     if isinstance(inner, TensorDictBase):
         return inner.get(key)[index]
     raise TypeError(
         f"HERSampler needs a tensor storage (LazyTensorStorage, LazyMemmapStorage), got "
-        f"{type(storage).__name__}."
+        f"{type(source).__name__}."
     )
+
+
+def _read_optional(source: TensorDictBase, key: NestedKey | None, index) -> torch.Tensor | None:
+    if key is None:
+        return None
+    column = source.get(key, None)
+    return None if column is None else column[index]
