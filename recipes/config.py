@@ -42,17 +42,19 @@ class AgentConfig:
     weight_decay: float = 0.0
     """L2 weight regularisation (Adam weight_decay) on both networks (the paper: 5e-3)."""
     action_l2: float = 1.0
-    """Weight of the actor's action penalty mean (pi / max_u)^2."""
+    """Weight of the actor's action penalty mean ((pi - centre) / half-range)^2 (baselines' (pi / max_u)^2)."""
     clip_target: bool = True
-    """Clip critic targets to [-1/(1-gamma), 0]."""
+    """Clip critic targets to the values the task's reward allows, [r_min/(1-gamma), r_max/(1-gamma)] from
+    its reward_range ([-1/(1-gamma), 0] for Fetch's sparse reward in {-1, 0})."""
     norm_eps: float = 0.01
     """Lower bound on the normaliser std."""
     norm_clip: float = 5.0
     """Normalised inputs are clipped to +-norm_clip."""
     lambda_rl: float = 1.0
     """Weight of the RL part of the actor loss (the paper: 1e-3 with demonstrations)."""
-    lambda_bc: float = 0.0
-    """Weight of the behaviour-cloning sum over demo rows (the paper: 1/N_D); 0: no BC loss."""
+    lambda_bc: float | None = 0.0
+    """Weight of the behaviour-cloning term on demo rows; None: the paper's 1/N_D, which follows
+    demo.batch_size (1 with bc_reduction=mean: a per-row mean already); 0: no BC loss."""
     q_filter: bool = True
     """Clone a demo action only where the critic rates it above the actor's (the Q-filter)."""
     bc_reduction: Literal["sum", "mean"] = "sum"

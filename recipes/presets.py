@@ -45,7 +45,7 @@ def ours(task: str, base: Config | None = None) -> Config:
     return _with(
         cfg,
         demo={"path": default_demo_path(task), "batch_size": 128, "collect_missing": True},
-        agent={"lambda_rl": 1e-3, "lambda_bc": 1.0 / 128, "q_filter": True},
+        agent={"lambda_rl": 1e-3, "lambda_bc": None, "q_filter": True},  # None: 1/N_D, following demo.batch_size
         log={"method": "ours"},
     )
 

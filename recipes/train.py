@@ -36,7 +36,7 @@ from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
 from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.fetch import register_fetch_envs
 from torchrl_demo.modules import GoalExploration, make_actor_critic
-from torchrl_demo.objectives import GoalDDPGLoss
+from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
 from torchrl_demo.trainers import (
     DDPGOptimizers,
     evaluate,
@@ -80,8 +80,9 @@ def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float):
 def build(cfg: Config) -> Components:
     """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
     _check_episode_length(cfg)
-    if cfg.demo.path is None and (cfg.agent.lambda_bc > 0 or not cfg.train.collect):
-        why = "agent.lambda_bc > 0" if cfg.agent.lambda_bc > 0 else "train.collect=False (offline BC)"
+    bc = cfg.agent.lambda_bc is None or cfg.agent.lambda_bc > 0  # None: 1/N_D
+    if cfg.demo.path is None and (bc or not cfg.train.collect):
+        why = f"agent.lambda_bc={cfg.agent.lambda_bc}" if bc else "train.collect=False (offline BC)"
         raise ValueError(f"{why} needs demonstrations: set --demo.path.")
     if cfg.log.method == "bc_her" and cfg.agent.init_actor is None:
         raise ValueError("method bc_her starts from a BC policy: pass --agent.init-actor runs/<bc_run_id>/best.pt.")
@@ -104,11 +105,13 @@ def build(cfg: Config) -> Components:
         random_eps=cfg.explore.random_eps,
     )
     explore_policy = TensorDictSequential(policy, exploration)
+    reward_fn = fetch_reward_fn(cfg.env.task)
     loss = GoalDDPGLoss(
         actor,
         critic,
         gamma=cfg.agent.gamma,
-        clip_target=cfg.agent.clip_target,
+        # the values the reward allows: [r_min / (1 - gamma), r_max / (1 - gamma)]
+        target_range=value_bounds(reward_fn.reward_range, cfg.agent.gamma) if cfg.agent.clip_target else None,
         action_l2=cfg.agent.action_l2,
         polyak=cfg.agent.polyak,
         lambda_rl=cfg.agent.lambda_rl,
@@ -119,7 +122,7 @@ def build(cfg: Config) -> Components:
     optim = DDPGOptimizers.adam(
         loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay
     )
-    sampler = HERSampler(fetch_reward_fn(cfg.env.task), strategy=cfg.her.strategy, k=cfg.her.k)
+    sampler = HERSampler(reward_fn, strategy=cfg.her.strategy, k=cfg.her.k)
     buffer = TensorDictReplayBuffer(
         storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size
     )

@@ -103,7 +103,9 @@ def test_bc_needs_the_demo_mask_and_valid_weights():
     loss = linear_critic_loss(lambda_bc=0.1)
     with pytest.raises(KeyError, match=r"GoalDDPGLoss\(lambda_bc=0.1\): the batch has no demo mask 'is_demo'"):
         loss(batch().exclude("is_demo"))
-    assert "loss_bc" not in linear_critic_loss()(batch().exclude("is_demo")).keys()
+    with pytest.raises(KeyError, match=r"lambda_bc=None\): the batch has no demo mask .* pass lambda_bc=0 to train"):
+        linear_critic_loss()(batch().exclude("is_demo"))  # the default is the paper's 1/N_D
+    assert "loss_bc" not in linear_critic_loss(lambda_bc=0.0)(batch().exclude("is_demo")).keys()
     with pytest.raises(ValueError, match="lambda_rl and lambda_bc"):
         linear_critic_loss(lambda_bc=-1.0)
     with pytest.raises(ValueError, match="not both 0"):
@@ -123,6 +125,8 @@ def test_q_filtered_bc_on_hand_built_numbers():
     assert out["q_demo_minus_pi"].item() == pytest.approx((1 + 0 + 1 - 1) / 4)
     assert q_filtered_bc(pi, a, q_demo, q_pi, lambda_bc=0.5)["loss_bc"].item() == pytest.approx(1.0)
     assert q_filtered_bc(pi, a, q_demo, q_pi, lambda_bc=1.0, reduction="mean")["loss_bc"].item() == pytest.approx(1.0)
+    # the default weight normalises per demo row once: the mean over the 2 accepted rows, not that / N_D
+    assert q_filtered_bc(pi, a, q_demo, q_pi, reduction="mean")["loss_bc"].item() == pytest.approx((1 + 1) / 2)
     assert q_filtered_bc(pi, a, None, None, use_q_filter=False, lambda_bc=1.0)["loss_bc"].item() == 8.0
     none = q_filtered_bc(pi, a, q_demo - 10, q_pi, reduction="mean")
     assert none["loss_bc"].item() == 0.0 and none["bc_accept"].item() == 0.0
@@ -154,3 +158,26 @@ def test_demo_rows_enter_the_critic_loss():
     target = loss.value_target(td)
     q = loss.critic(td["observation"], td["desired_goal"], td["action"])
     assert torch.allclose(base, (target - q).pow(2).mean())  # the MSE over all rows, demos included
+
+
+def test_both_losses_have_the_same_default_bc_weight_one_over_n_demo():
+    # GoalDDPGLoss and QFilteredBCLoss default to lambda_bc=None = 1/N_D of each batch (the paper's
+    # weight, following the number of demo rows, e.g. --demo.batch-size), with the same filter
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import ValueOperator
+
+    from torchrl_demo.objectives import QFilteredBCLoss
+
+    goal = linear_critic_loss(lambda_rl=1e-3)
+    bc = QFilteredBCLoss(
+        TensorDictModule(goal.actor, in_keys=["observation", "desired_goal"], out_keys=["action"]),
+        ValueOperator(goal.critic, in_keys=["observation", "desired_goal", "action"]),
+    )
+    for n_demo in (2, 4):
+        td = batch(n=6, n_demo=n_demo)
+        out_goal, out_bc = goal(td), bc(td)
+        pi = goal.actor(td["observation"], td["desired_goal"]).detach()
+        demo = td["is_demo"]
+        keep = td["action"][demo, 0] > pi[demo, 0]
+        expected = ((pi[demo] - td["action"][demo]).pow(2).sum(-1) * keep).sum() / n_demo
+        assert torch.allclose(out_goal["loss_bc"], expected) and torch.allclose(out_bc["loss_bc"], expected)

@@ -146,3 +146,27 @@ def test_errors_are_clear():
         QFilteredBCLoss.from_loss_module(QFilteredBCLoss(actor, critic))
     assert set(QFilteredBCLoss(actor, critic).in_keys) == {"observation", "action", "is_demo"}
     assert len(list(QFilteredBCLoss.from_loss_module(DDPGLoss(actor, critic)).value_params.keys())) > 0
+
+
+def test_the_q_filter_builds_no_graph():
+    # the mask is detached: Q(s, a_demo) and Q(s, pi(s)) must be computed without a graph
+    actor, critic = networks()
+    outputs = []
+    critic.register_forward_hook(lambda module, args, out: outputs.append(out.get("state_action_value")))
+    out = QFilteredBCLoss(actor, critic)(batch())
+    assert len(outputs) == 2 and not any(q.requires_grad for q in outputs)
+    assert out["loss_bc"].requires_grad
+
+
+def test_demo_row_count_follows_the_batch_dtype_and_device():
+    actor, critic = networks()
+    out = QFilteredBCLoss(actor.double(), critic.double())(batch().apply(lambda t: t.double() if t.is_floating_point() else t))
+    assert out["demo_rows"].dtype == torch.float64 and out["demo_rows"] == N_DEMO
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_every_output_is_on_the_batch_device():
+    actor, critic = networks()
+    out = QFilteredBCLoss(actor.cuda(), critic.cuda())(batch().cuda())
+    assert {v.device.type for v in out.values()} == {"cuda"} and out["demo_rows"] == N_DEMO

@@ -115,7 +115,7 @@ def test_demo_plumbing(tmp_path):
     with pytest.raises(ValueError, match="needs demonstrations: set --demo.path"):
         build(no_demos)
     ours = cli(["push-ours"])
-    assert ours.demo.path == "demos/data/push_100" and ours.agent.lambda_bc == 1 / 128 and ours.log.method == "ours"
+    assert ours.demo.path == "demos/data/push_100" and ours.agent.lambda_bc is None and ours.log.method == "ours"
 
 
 def test_method_presets_differ_only_where_the_paper_says():
@@ -123,7 +123,8 @@ def test_method_presets_differ_only_where_the_paper_says():
 
     ours = flatten(cli(["pick-and-place-ours"]))
     assert ours["demo.path"] == "demos/data/pick_and_place_100" and ours["demo.collect_missing"]
-    assert (ours["agent.lambda_rl"], ours["agent.lambda_bc"], ours["agent.q_filter"]) == (1e-3, 1 / 128, True)
+    # lambda_bc None: the loss weighs BC by 1/N_D of each batch, which follows --demo.batch-size
+    assert (ours["agent.lambda_rl"], ours["agent.lambda_bc"], ours["agent.q_filter"]) == (1e-3, None, True)
     her = flatten(cli(["pick-and-place-her"]))
     expected = {
         "no-bc": {"agent.lambda_rl": 1.0, "agent.lambda_bc": 0.0, "log.method": "no_bc"},
@@ -139,7 +140,7 @@ def test_method_presets_differ_only_where_the_paper_says():
     bc_her = flatten(cli(["pick-and-place-bc-her"]))
     assert {k: v for k, v in bc_her.items() if her[k] != v} == {"log.method": "bc_her"}
     paper = flatten(cli(["pick-and-place-ours-paper"]))
-    assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] == 1 / 128
+    assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] is None
     assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper"}
     # each description gives the paper's name of the method
     assert all("paper" in d or "ablation" in d for name, (d, _) in presets().items() if name != "reach-ci")
@@ -202,7 +203,7 @@ def test_build_plumbing(tmp_path):
     widths = [m.out_features for m in c.loss.actor.net if isinstance(m, torch.nn.Linear)]
     assert widths == [32, 16, 4]
     assert [m.out_features for m in c.loss.critic.net if isinstance(m, torch.nn.Linear)] == [32, 16, 1]
-    assert c.loss.gamma == 0.9 and c.loss.polyak == 0.8 and c.loss.action_l2 == 0.5 and not c.loss.clip_target
+    assert c.loss.gamma == 0.9 and c.loss.polyak == 0.8 and c.loss.action_l2 == 0.5 and c.loss.target_range is None
     assert c.loss.actor.obs_norm.eps == 0.02 and c.loss.actor.goal_norm.clip == 4.0
     assert c.optim.actor.param_groups[0]["lr"] == 3e-4 and c.optim.critic.param_groups[0]["lr"] == 2e-4
     assert c.optim.actor.param_groups[0]["weight_decay"] == 1e-5

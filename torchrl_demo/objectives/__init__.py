@@ -1,6 +1,20 @@
-"""Losses: goal-conditioned DDPG, and the Q-filtered behaviour-cloning term (also for TorchRL's DDPGLoss/TD3Loss)."""
+"""Losses: goal-conditioned DDPG, the Q-filtered behaviour-cloning term, and the pieces that make
+TorchRL's own DDPGLoss the same method (target clipping, action penalty, weighted combination)."""
 
 from torchrl_demo.objectives.bc import QFilteredBCLoss, bc_loss, q_filter, q_filtered_bc
+from torchrl_demo.objectives.composition import ActionL2Loss, CombinedLoss, tie_target_buffers
 from torchrl_demo.objectives.ddpg import GoalDDPGLoss
+from torchrl_demo.objectives.targets import ClippedTD0Estimator, value_bounds
 
-__all__ = ["GoalDDPGLoss", "QFilteredBCLoss", "bc_loss", "q_filter", "q_filtered_bc"]
+__all__ = [
+    "ActionL2Loss",
+    "ClippedTD0Estimator",
+    "CombinedLoss",
+    "GoalDDPGLoss",
+    "QFilteredBCLoss",
+    "bc_loss",
+    "q_filter",
+    "q_filtered_bc",
+    "tie_target_buffers",
+    "value_bounds",
+]

@@ -53,12 +53,13 @@ def bc_loss(policy_action: torch.Tensor, demo_action: torch.Tensor, mask: torch.
     return per_row.sum()
 
 
-def demo_mask(td: TensorDictBase, key: NestedKey, owner: str) -> torch.Tensor:
+def demo_mask(td: TensorDictBase, key: NestedKey, owner: str, hint: str | None = None) -> torch.Tensor:
     """The flat bool ``is_demo`` mask of a batch; a clear error naming ``owner`` if it is missing."""
     demo = td.get(key, None)
     if demo is None:
         raise KeyError(
-            f"{owner}: the batch has no demo mask {key!r} (torchrl_demo.data.demos.sample_mixed writes it)."
+            f"{owner}: the batch has no demo mask {key!r} (torchrl_demo.data.demos.sample_mixed writes it)"
+            + (f"; {hint}." if hint else ".")
         )
     return demo.reshape(-1).bool()
 
@@ -76,9 +77,11 @@ def q_filtered_bc(
     """The weighted BC term on demo rows only, and its detached diagnostics.
 
     ``loss_bc = lambda_bc * sum_i ||pi(s_i) - a_i||^2 * 1[Q(s_i, a_i) > Q(s_i, pi(s_i))]``
-    (``reduction="sum"``, the paper and baselines; ``lambda_bc=None`` means ``1 / N_D``, the
-    number of demo rows given) or ``lambda_bc * mean`` of the same over the accepted rows
-    (``reduction="mean"``; 0 when none is accepted). The mask has no gradient.
+    (``reduction="sum"``, the paper and baselines) or ``lambda_bc * mean`` of the same over the
+    accepted rows (``reduction="mean"``; 0 when none is accepted). The mask has no gradient.
+
+    ``lambda_bc=None`` (default) normalises per demo row once: ``1 / N_D`` (N_D = the demo rows
+    given, the paper's weight) for the sum; 1 for the mean, which is already per row.
 
     Returns ``loss_bc`` (with gradient to ``policy_action`` only) and, detached, ``bc_accept``
     (fraction of demo rows the filter accepts; 1 without filter), ``bc_error`` (mean squared
@@ -98,7 +101,10 @@ def q_filtered_bc(
         keep = torch.ones(n, dtype=torch.bool, device=policy_action.device)
     per_row = _squared_error(policy_action, demo_action)
     total = (per_row * keep.to(per_row.dtype)).sum()
-    weight = (1.0 / max(n, 1)) if lambda_bc is None else float(lambda_bc)
+    if lambda_bc is not None:
+        weight = float(lambda_bc)
+    else:  # one per-row normalisation: the mean has it already (dividing again by N_D was a bug)
+        weight = 1.0 / max(n, 1) if reduction == "sum" else 1.0
     if reduction == "mean":
         total = total / keep.sum().clamp_min(1)
     zero = policy_action.new_zeros(())
@@ -119,10 +125,11 @@ class QFilteredBCLoss(LossModule):
     ``TD3Loss`` (TensorDictModules writing ``action`` and ``state_action_value``), so the
     paper's actor objective ``lambda_rl * J_RL + lambda_bc * L_BC`` is::
 
-        ddpg = DDPGLoss(actor, critic)              # or TD3Loss(actor, critic, action_spec=...)
+        ddpg = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)  # or TD3Loss(...)
         bc = QFilteredBCLoss.from_loss_module(ddpg)  # lambda_bc = 1/N_D by default
-        out_rl, out_bc = ddpg(batch), bc(batch)
-        (lambda_rl * out_rl["loss_actor"] + out_rl["loss_value"] + out_bc["loss_bc"]).backward()
+        loss = CombinedLoss([ddpg, bc], weights={"loss_actor": lambda_rl})
+
+    (docs/guide.md has the whole method: clipped TD(0) targets, the action penalty, soft updates.)
 
     Only rows with ``is_demo`` enter; the demo rows stay in the batch for the critic loss. The
     filter compares ``Q(s, a_demo)`` and ``Q(s, pi(s))`` from the *current* critic, strictly,
@@ -139,7 +146,8 @@ class QFilteredBCLoss(LossModule):
         value_network: module writing ``state_action_value`` from observation entries and ``action``.
 
     Keyword Args:
-        lambda_bc: weight of the BC sum; None (default) means 1 / (demo rows in the batch), the paper's 1/N_D.
+        lambda_bc: weight of the BC term; None (default): 1 / (demo rows in the batch), the paper's
+            1/N_D, for ``reduction="sum"``, and 1 for ``"mean"`` (see :func:`q_filtered_bc`).
         q_filter: apply the Q-filter (False: plain BC on every demo row).
         reduction: "sum" (paper/baselines) or "mean" over the accepted rows.
         q_reduce: how Q values of stacked critics are reduced: "min" or "first".
@@ -229,17 +237,18 @@ class QFilteredBCLoss(LossModule):
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
-        demo_rows = td[demo_mask(td, k.is_demo, "QFilteredBCLoss")]
+        demo = demo_mask(td, k.is_demo, "QFilteredBCLoss")
+        demo_rows = td[demo]
         demo_action = demo_rows.get(k.action)
         pi = self.actor_network(demo_rows.select(*self.actor_network.in_keys).copy()).get(k.action)
         q_demo = q_pi = None
         if self.use_q_filter:
-            with torch.no_grad():
+            with torch.no_grad():  # the mask has no gradient: build no graph for it
                 q_demo = self._q(demo_rows)
-            q_pi = self._q(demo_rows.copy().set(k.action, pi))
+                q_pi = self._q(demo_rows.copy().set(k.action, pi.detach()))
         out = q_filtered_bc(
             pi, demo_action, q_demo, q_pi, lambda_bc=self.lambda_bc, use_q_filter=self.use_q_filter,
             reduction=self.reduction,
         )
-        out["demo_rows"] = torch.tensor(float(demo_rows.shape[0]))
+        out["demo_rows"] = demo.sum().to(pi.dtype)  # counted on the batch's device
         return TensorDict(out, batch_size=[])

@@ -12,6 +12,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_demo.modules.networks import GoalActor, GoalCritic
 from torchrl_demo.objectives.bc import Reduction, demo_mask, q_filtered_bc
+from torchrl_demo.objectives.targets import check_target_range
 
 __all__ = ["GoalDDPGLoss"]
 
@@ -19,25 +20,40 @@ __all__ = ["GoalDDPGLoss"]
 class GoalDDPGLoss(LossModule):
     """DDPG loss with target actor and critic, clipped targets and an action L2 penalty.
 
-    Critic: ``y = clip(r_t + gamma * (1 - terminated) * Q'(s_{t+1}, g, pi'(s_{t+1}, g)),
-    -1/(1-gamma), 0)`` with ``r_t = r(ag(s_{t+1}), g)`` as stored (or relabelled by HER), and
-    ``loss_value = mean (y - Q(s_t, g, a_t))^2``. Time-limit truncation is *not* a terminal state:
-    the target bootstraps through it (Fetch episodes are only truncated), as baselines does.
+    Critic: ``y = clip(r_t + gamma * (1 - terminated) * Q'(s_{t+1}, g, pi'(s_{t+1}, g)), lo, hi)``
+    with ``r_t = r(ag(s_{t+1}), g)`` as stored (or relabelled by HER), ``(lo, hi) = target_range``
+    (:func:`~torchrl_demo.objectives.value_bounds` of the reward function's ``reward_range``:
+    ``[-1/(1-gamma), 0]`` for sparse Fetch rewards), and ``loss_value = mean (y - Q(s_t, g, a_t))^2``.
+    Time-limit truncation is *not* a terminal state: the target bootstraps through it (Fetch
+    episodes are only truncated), as baselines does.
 
-    Actor: ``loss_actor = -mean Q(s, g, pi(s, g)) + action_l2 * mean (pi / max_u)^2``, with the
-    critic's weights detached (the actor loss never moves the critic). Both terms can be summed
-    and back-propagated at once.
+    Actor: ``loss_actor = lambda_rl * (-mean Q(s, g, pi(s, g)) + action_l2 * mean ((pi - c) / h)^2)``
+    with ``c, h`` the centre and half-width of the action bounds (baselines' ``pi / max_u`` for
+    symmetric bounds), and the critic's weights detached (the actor loss never moves the critic).
 
-    With demonstrations (Nair et al. 2018; baselines' ``bc_loss``/``q_filter``), ``loss_actor`` is
-    weighted by ``lambda_rl`` and rows flagged by ``is_demo`` add a behaviour-cloning term
-    ``loss_bc = lambda_bc * sum_demo ||pi(s) - a||^2 * 1[Q(s, a) > Q(s, pi(s))]`` (the indicator
-    only with ``q_filter=True``; :func:`~torchrl_demo.objectives.q_filtered_bc`, the same function
-    :class:`~torchrl_demo.objectives.QFilteredBCLoss` uses). The paper: ``lambda_rl = 1e-3``,
-    ``lambda_bc = 1 / N_D``. The critic loss stays the MSE over all rows, demos included. As in
-    TorchRL, the quantity to back-propagate is the sum of the ``loss_*`` entries.
+    With demonstrations (Nair et al. 2018; baselines' ``bc_loss``/``q_filter``), rows flagged by
+    ``is_demo`` add ``loss_bc = lambda_bc * sum_demo ||pi(s) - a||^2 * 1[Q(s, a) > Q(s, pi(s))]``
+    (the indicator only with ``q_filter=True``; :func:`~torchrl_demo.objectives.q_filtered_bc`, the
+    function :class:`~torchrl_demo.objectives.QFilteredBCLoss` uses, with the same defaults:
+    ``lambda_bc=None`` is the paper's ``1 / N_D``, N_D the demo rows of the batch). The critic loss
+    stays the MSE over all rows, demos included. As in TorchRL, the quantity to back-propagate is
+    the sum of the ``loss_*`` entries.
 
     Targets are explicit copies of the networks (sharing the normalisers); update them with
     :meth:`update_targets` (``polyak = 0.95`` is baselines', i.e. TorchRL's ``tau = 0.05``).
+
+    Why this class and not TorchRL's ``DDPGLoss``: the same method composed from TorchRL's pieces
+    (``DDPGLoss(delay_actor=True, delay_value=True)`` + :class:`ClippedTD0Estimator` +
+    :class:`ActionL2Loss` + :class:`QFilteredBCLoss` in a :class:`CombinedLoss`, ``SoftUpdate``;
+    docs/guide.md) gives the same updates (``tests/objectives/test_torchrl_equivalence.py``) but
+    is slower: ``bench/loss_speed.py`` (1 torch thread, 256 agent + 128 demo rows, 3x256 MLPs,
+    both paths in alternating blocks of 40 updates) measured the composition 1.42x and 1.63x
+    slower per update (49.6 vs 70.6 and 71.9 vs 117.3 ms, two runs on this project's 2-core
+    machine under load from other jobs), outside the 15 % the project accepts. The pieces cannot share
+    work: the action penalty and the BC term each run the actor again (TorchRL's actor loss does not
+    expose ``pi(s)``) and the Q-filter asks the critic through a parameter swap, where this class
+    computes ``pi(s)`` and ``Q(s, pi(s))`` once for the actor loss, the penalty, the filter and BC.
+    The loop is update-bound (DESIGN.md), so the recipe keeps this class.
 
     Args:
         actor: a :class:`~torchrl_demo.modules.GoalActor`.
@@ -45,11 +61,13 @@ class GoalDDPGLoss(LossModule):
 
     Keyword Args:
         gamma: discount.
-        clip_target: clip targets to ``[-1/(1-gamma), 0]`` (valid for rewards in ``[-1, 0]``).
+        target_range: ``(lo, hi)`` to clip the critic targets to, e.g.
+            ``value_bounds(reward_fn.reward_range, gamma)``; None: no clipping.
         action_l2: weight of the action penalty.
         polyak: default coefficient of :meth:`update_targets`.
         lambda_rl: weight of the RL part of the actor loss (paper: 1e-3 with demos, 1 without).
-        lambda_bc: weight of the behaviour-cloning sum over demo rows (paper: 1/N_D); 0 disables it.
+        lambda_bc: weight of the behaviour-cloning sum over demo rows; None (default): 1 / N_D
+            (the paper's; 1 with ``bc_reduction="mean"``); 0: no BC term and no demo mask needed.
         q_filter: clone only demo rows where ``Q(s, a) > Q(s, pi(s))``.
         bc_reduction: "sum" over the accepted demo rows (paper) or "mean" over them.
     """
@@ -64,7 +82,7 @@ class GoalDDPGLoss(LossModule):
             action: the action taken at ``t``.
             reward: reward of the transition.
             terminated: true terminal states (no bootstrap); truncation is ignored on purpose.
-            is_demo: bool mask of demonstration rows (read only when ``lambda_bc > 0``).
+            is_demo: bool mask of demonstration rows (read unless ``lambda_bc == 0``).
         """
 
         observation: NestedKey = "observation"
@@ -83,11 +101,11 @@ class GoalDDPGLoss(LossModule):
         critic: GoalCritic,
         *,
         gamma: float = 0.98,
-        clip_target: bool = True,
+        target_range: tuple[float, float] | None = None,
         action_l2: float = 1.0,
         polyak: float = 0.95,
         lambda_rl: float = 1.0,
-        lambda_bc: float = 0.0,
+        lambda_bc: float | None = None,
         q_filter: bool = True,
         bc_reduction: Reduction = "sum",
     ):
@@ -102,19 +120,26 @@ class GoalDDPGLoss(LossModule):
         self.target_actor = actor.target_copy()
         self.target_critic = critic.target_copy()
         self.gamma = float(gamma)
-        self.clip_target = bool(clip_target)
+        self.target_range = check_target_range(target_range, "GoalDDPGLoss")
         self.action_l2 = float(action_l2)
         if not 0.0 <= polyak <= 1.0:
             raise ValueError(f"GoalDDPGLoss: polyak must be in [0, 1], got {polyak!r}.")
         self.polyak = float(polyak)
-        if lambda_rl < 0 or lambda_bc < 0 or lambda_rl == lambda_bc == 0:
+        if lambda_rl < 0 or (lambda_bc is not None and lambda_bc < 0) or lambda_rl == lambda_bc == 0:
             raise ValueError(
-                f"GoalDDPGLoss: lambda_rl and lambda_bc must be >= 0 and not both 0, got {lambda_rl!r}, {lambda_bc!r}."
+                f"GoalDDPGLoss: lambda_rl and lambda_bc must be >= 0 (lambda_bc may be None: 1/N_D) and not both 0, "
+                f"got {lambda_rl!r}, {lambda_bc!r}."
             )
-        self.lambda_rl, self.lambda_bc, self.q_filter = float(lambda_rl), float(lambda_bc), bool(q_filter)
+        self.lambda_rl, self.q_filter = float(lambda_rl), bool(q_filter)
+        self.lambda_bc = None if lambda_bc is None else float(lambda_bc)
         if bc_reduction not in ("sum", "mean"):
             raise ValueError(f"GoalDDPGLoss: bc_reduction must be 'sum' or 'mean', got {bc_reduction!r}.")
         self.bc_reduction = bc_reduction
+
+    @property
+    def uses_bc(self) -> bool:
+        """True unless ``lambda_bc == 0``: then there is no BC term and batches need no ``is_demo``."""
+        return self.lambda_bc != 0
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -125,7 +150,7 @@ class GoalDDPGLoss(LossModule):
         k = self.tensor_keys
         keys = [k.observation, k.desired_goal, k.action, self._next(k.observation), self._next(k.desired_goal),
                 k.reward, k.terminated]
-        return keys + ([k.is_demo] if self.lambda_bc > 0 else [])
+        return keys + ([k.is_demo] if self.uses_bc else [])
 
     def _next(self, key: NestedKey) -> tuple:
         return ("next",) + ((key,) if isinstance(key, str) else tuple(key))
@@ -140,8 +165,8 @@ class GoalDDPGLoss(LossModule):
             reward = td.get(k.reward).reshape(q_next.shape)
             not_terminal = (~td.get(k.terminated).reshape(q_next.shape).bool()).to(q_next.dtype)
             target = reward + self.gamma * not_terminal * q_next
-            if self.clip_target:
-                target = target.clamp(-1.0 / (1.0 - self.gamma), 0.0)
+            if self.target_range is not None:
+                target = target.clamp(*self.target_range)
         return target
 
     def actor_terms(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -171,7 +196,7 @@ class GoalDDPGLoss(LossModule):
             "q_pi": q_pi.detach().mean(),
             "target_value": target.mean(),
         }
-        if self.lambda_bc > 0:
+        if self.uses_bc:
             out.update(self._bc_terms(td, pi, q.detach(), q_pi.detach()))
         return TensorDict(out, batch_size=[])
 
@@ -179,11 +204,13 @@ class GoalDDPGLoss(LossModule):
     def uses_critic(self) -> bool:
         """False only for plain BC (``lambda_rl == 0`` without Q-filter): then :meth:`forward`
         returns ``loss_bc`` alone and the critic is neither trained nor evaluated."""
-        return self.lambda_rl > 0 or (self.lambda_bc > 0 and self.q_filter)
+        return self.lambda_rl > 0 or (self.uses_bc and self.q_filter)
 
     def _bc_terms(self, td, pi, q, q_pi) -> dict:
         k = self.tensor_keys
-        demo = demo_mask(td, k.is_demo, f"GoalDDPGLoss(lambda_bc={self.lambda_bc})")
+        demo = demo_mask(
+            td, k.is_demo, f"GoalDDPGLoss(lambda_bc={self.lambda_bc})", hint="pass lambda_bc=0 to train without demonstrations"
+        )
         out = q_filtered_bc(
             pi[demo], td.get(k.action)[demo], None if q is None else q[demo], None if q_pi is None else q_pi[demo],
             lambda_bc=self.lambda_bc, use_q_filter=self.q_filter, reduction=self.bc_reduction,
