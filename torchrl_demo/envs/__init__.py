@@ -1,5 +1,7 @@
-"""Environment factories, goal rewards and the stacking tasks' ids and observation layout."""
+"""Environment factories, goal rewards, resets to demonstration states, and the stacking tasks' ids and
+observation layout."""
 
+from torchrl_demo.envs.demo_reset import DemoStateReset
 from torchrl_demo.envs.fetch import FETCH_TASKS, FetchEnv, fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
 from torchrl_demo.envs.stack_layout import (
@@ -19,6 +21,7 @@ from torchrl_demo.envs.stack_layout import (
 )
 
 __all__ = [
+    "DemoStateReset",
     "FETCH_TASKS",
     "MAX_STACK_BLOCKS",
     "STACK_BLOCK_DIM",

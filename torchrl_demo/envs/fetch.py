@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase, ParallelEnv
+from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
 from torchrl_demo.envs.stack_layout import STACK_TASKS
@@ -197,6 +197,25 @@ class FetchEnv(EnvBase):
         for env, seed in zip(self.gym_envs, seeds):
             env.action_space.seed(seed)
 
+    def restore_copies(self, copies: Sequence[int], states: Sequence[np.ndarray], goals: Sequence[np.ndarray]) -> None:
+        """Puts copy ``copies[j]`` into the recorded simulator state ``states[j]`` with the goal
+        ``goals[j]`` (:func:`~torchrl_demo.envs.sim_state.set_sim_state`: exact state, then
+        ``mj_forward``), as the start of its current episode: call it right after the copy's reset,
+        so that its time limit counts the usual number of steps from there. The next output reads
+        the restored observation (:class:`~torchrl_demo.envs.DemoStateReset` writes it into the
+        reset's output)."""
+        from torchrl_demo.envs.sim_state import set_sim_state
+
+        for i, state, goal in zip(copies, states, goals, strict=True):
+            env = self.gym_envs[i]
+            obs = set_sim_state(env, state, goal)
+            success = float(env.unwrapped._is_success(obs["achieved_goal"], obs["desired_goal"]))
+            self._store(i, obs, success)
+
+    def current_observation(self) -> TensorDictBase:
+        """The entries every copy would report now (observation, goals, ``is_success``)."""
+        return self._out({})
+
     def close(self, *, raise_if_closed: bool = True) -> None:
         for env in self.gym_envs:
             env.close()
@@ -210,6 +229,7 @@ def make_fetch_env(
     parallel: bool = False,
     seed: int | Sequence[int] | None = None,
     device: str = "cpu",
+    demo_reset=None,
 ) -> EnvBase:
     """Builds a batched TorchRL env (batch size ``[num_envs]``) for a Fetch task.
 
@@ -222,6 +242,9 @@ def make_fetch_env(
             ``i`` is seeded with ``seed[i]`` (independent streams, see
             :class:`~torchrl_demo.trainers.SeedTree`).
         device: device of the env outputs.
+        demo_reset: a :class:`~torchrl_demo.envs.DemoStateReset` (resets to demonstration states,
+            for training envs only): on the in-process env, or a copy with its own random stream
+            (:meth:`~torchrl_demo.envs.DemoStateReset.for_worker`) on each worker's env.
     """
     _check_task(task)
     if num_envs < 1:
@@ -233,14 +256,27 @@ def make_fetch_env(
             raise ValueError(f"make_fetch_env: got {len(seeds)} seeds for num_envs={num_envs}.")
     if parallel:
         # stacking: the workers get the EnvSpec, whose entry point imports envs.stack there
-        make = functools.partial(FetchEnv, _stack_spec(task) if task in STACK_TASKS else task, device=device)
-        kwargs = [{"seeds": [s]} for s in seeds] if seeds is not None else None  # one seed per worker's env
+        spec = _stack_spec(task) if task in STACK_TASKS else task
+        make = functools.partial(_worker_env if demo_reset is not None else FetchEnv, spec, device=device)
+        kwargs = [{} for _ in range(num_envs)]
+        for i, kw in enumerate(kwargs):
+            if seeds is not None:
+                kw["seeds"] = [seeds[i]]  # one seed per worker's env
+            if demo_reset is not None:
+                kw["demo_reset"] = demo_reset.for_worker(i)
         env: EnvBase = ParallelEnv(num_envs, make, create_env_kwargs=kwargs, mp_start_method="spawn")
     else:
         env = FetchEnv(task, num_envs=num_envs, device=device, seeds=seeds)
+        if demo_reset is not None:
+            env = TransformedEnv(env, demo_reset)
     if isinstance(seed, int):
         env.set_seed(seed)
     return env
+
+
+def _worker_env(task, *, device="cpu", seeds=None, demo_reset=None) -> EnvBase:
+    """One worker's env of ``make_fetch_env(..., parallel=True, demo_reset=...)`` (picklable)."""
+    return TransformedEnv(FetchEnv(task, device=device, seeds=seeds), demo_reset)
 
 
 def fetch_reward_fn(task: str) -> SparseGoalReward | StackReward:

@@ -1,0 +1,160 @@
+"""DemoStateReset: resets to demonstration states, exact, at rate p, inside collectors and workers."""
+
+import numpy as np
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+
+from demos.collect import record_episode
+from demos.scripted import DEFAULT_QUALITY, make_demonstrator
+from torchrl_demo.data.demos import save_demo_set
+from torchrl_demo.envs import DemoStateReset, FetchEnv, make_fetch_env
+from torchrl_demo.envs.sim_state import get_sim_state
+
+pytestmark = pytest.mark.mujoco
+TASK = "FetchPickAndPlace-v4"
+TOL = 5e-3  # observation after a restore vs the recorded one (see check_restored)
+
+
+class RandomActor:
+    """A 'demonstrator' of random actions (any task), seeded."""
+
+    def __init__(self, seed):
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self):
+        pass
+
+    def act(self, obs, goal):
+        return self.rng.uniform(-1, 1, 4).astype(np.float32)
+
+
+def demo_set(path, task, demonstrator, episodes=3):
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the stacking tasks)
+    from torchrl_demo.envs.fetch import register_fetch_envs
+
+    register_fetch_envs()
+    env = gym.make(task)
+    eps = torch.stack([record_episode(env, demonstrator, seed=100 + i)[0] for i in range(episodes)])
+    env.close()
+    save_demo_set(path, eps, task=task, generator={"name": "test"}, seed=0)
+    return eps
+
+
+@pytest.fixture(scope="module")
+def pick_demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "pp"
+    return path, demo_set(path, TASK, make_demonstrator(TASK, DEFAULT_QUALITY[TASK], seed=0))
+
+
+def check_restored(env, transform, demos, out):
+    """Every demo start of the latest reset equals the recorded state; its goal is the demo's final
+    achieved goal."""
+    assert transform.last
+    for copy, ep, t in transform.last:
+        # the simulator state exactly (mj_setState); the observation within one MuJoCo substep of motion:
+        # Fetch reads site positions that mj_step computed before its last substep (sim_state.py;
+        # seen up to 3.3 mm for a falling block), set_sim_state computes them for the state itself
+        assert np.array_equal(get_sim_state(env.gym_envs[copy]), demos["sim_state"][ep, t].numpy())
+        row = out[copy] if out.batch_size else out
+        torch.testing.assert_close(row["observation"], demos["observation"][ep, t], atol=TOL, rtol=0)
+        torch.testing.assert_close(row["achieved_goal"], demos["achieved_goal"][ep, t], atol=TOL, rtol=0)
+        assert torch.equal(row["desired_goal"], demos["next", "achieved_goal"][ep, -1])
+
+
+def test_restores_recorded_states_with_the_final_goal(pick_demos):
+    path, demos = pick_demos
+    t = DemoStateReset.from_demo_set(path, p=1.0, seed=0)
+    env = TransformedEnv(FetchEnv(TASK, num_envs=3, seeds=[1, 2, 3]), t)
+    for _ in range(3):
+        out = env.reset()
+        assert len(t.last) == 3
+        check_restored(env.base_env, t, demos, out)
+    assert t.resets == t.demo_resets == 9
+
+
+def test_fraction_is_p_and_p0_changes_nothing(pick_demos):
+    path, _ = pick_demos
+    t = DemoStateReset.from_demo_set(path, p=0.3, seed=1)
+    env = TransformedEnv(FetchEnv(TASK, num_envs=4, seeds=[1, 2, 3, 4]), t)
+    for _ in range(300):
+        env.reset()
+    n = t.resets
+    assert n == 1200
+    sigma = (0.3 * 0.7 / n) ** 0.5
+    assert abs(t.demo_resets / n - 0.3) < 4 * sigma, t.demo_resets / n
+
+    def rollout(env):
+        env.set_seed(7)
+        g = torch.Generator().manual_seed(0)
+        policy = lambda td: td.set("action", torch.rand(td.batch_size + (4,), generator=g) * 2 - 1)  # noqa: E731
+        return env.rollout(120, policy, break_when_any_done=False)  # crosses two automatic resets
+
+    plain = rollout(FetchEnv(TASK, num_envs=2))
+    off = rollout(TransformedEnv(FetchEnv(TASK, num_envs=2), DemoStateReset.from_demo_set(path, p=0.0)))
+    for key in ("observation", "desired_goal", ("next", "observation"), ("next", "reward")):
+        assert torch.equal(plain[key], off[key]), key
+
+
+def test_inside_a_collector_with_automatic_resets(pick_demos):
+    path, demos = pick_demos
+    t = DemoStateReset.from_demo_set(path, p=1.0, seed=2)
+    env = TransformedEnv(FetchEnv(TASK, num_envs=2, seeds=[5, 6]), t)
+    g = torch.Generator().manual_seed(0)
+    policy = lambda td: td.set("action", torch.rand(td.batch_size + (4,), generator=g) * 2 - 1)  # noqa: E731
+    collector = Collector(env, policy, frames_per_batch=200, total_frames=400)
+    recorded = demos["observation"].reshape(-1, demos["observation"].shape[-1])
+    batches = list(collector)
+    collector.shutdown()
+    for batch in batches:
+        assert batch.shape == (2, 100)
+        done = batch["next", "done"].squeeze(-1)
+        # the episode that starts from a demo state still runs the task's 50 steps
+        assert done[:, 49].all() and done[:, 99].all() and done.sum() == 4
+        for start in (0, 50):  # every episode's first observation is a recorded demo state
+            first = batch["observation"][:, start]
+            dist = (first[:, None] - recorded[None]).abs().amax(-1).amin(-1)
+            assert (dist < TOL).all(), dist
+    assert t.resets == t.demo_resets >= 6  # the collector's first reset and its automatic ones
+
+
+def test_worker_processes(pick_demos):
+    path, demos = pick_demos
+    t = DemoStateReset.from_demo_set(path, p=1.0, seed=3)
+    env = make_fetch_env(TASK, num_envs=2, parallel=True, seed=[1, 2], demo_reset=t)
+    try:
+        out = env.reset()
+        recorded = demos["observation"].reshape(-1, demos["observation"].shape[-1])
+        dist = (out["observation"][:, None] - recorded[None]).abs().amax(-1).amin(-1)
+        assert (dist < TOL).all(), dist
+        finals = demos["next", "achieved_goal"][:, -1]
+        assert all(any(torch.equal(g, f) for f in finals) for g in out["desired_goal"])
+    finally:
+        env.close()
+
+
+def test_stacking_states_restore_exactly(tmp_path):
+    task = "FetchStack2-v0"
+    demos = demo_set(tmp_path / "s2", task, RandomActor(0), episodes=2)
+    t = DemoStateReset.from_demo_set(tmp_path / "s2", p=1.0, seed=4)
+    env = TransformedEnv(FetchEnv(task, num_envs=2, seeds=[1, 2]), t)
+    check_restored(env.base_env, t, demos, env.reset())
+
+
+def test_wrong_task_or_no_states_is_refused(pick_demos, tmp_path):
+    path, demos = pick_demos
+    with pytest.raises(ValueError, match="demonstrations are of 'FetchPickAndPlace-v4', the env runs 'FetchPush-v4'"):
+        TransformedEnv(FetchEnv("FetchPush-v4", num_envs=2), DemoStateReset.from_demo_set(path, p=0.5))
+    from torchrl_demo.data.demos import DemoSetError
+
+    with pytest.raises(DemoSetError, match="used with 'FetchPush-v4'"):
+        DemoStateReset.from_demo_set(path, p=0.5, task="FetchPush-v4")
+    no_state = demos.exclude("sim_state", "sim_goal", "is_success", ("next", "sim_state"), ("next", "sim_goal"))
+    save_demo_set(tmp_path / "bare", no_state, task=TASK, generator={"name": "test"}, seed=0)
+    with pytest.raises(DemoSetError, match="has no simulator states"):
+        DemoStateReset.from_demo_set(tmp_path / "bare", p=0.5)
+    with pytest.raises(ValueError, match=r"p must be in \[0, 1\]"):
+        DemoStateReset.from_demo_set(path, p=1.5)

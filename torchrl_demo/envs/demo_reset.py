@@ -1,0 +1,166 @@
+"""Resets to demonstration states (Nair et al. 2018, "Resets to demonstration states").
+
+"For a fraction of the training episodes, we reset to a state drawn from a demonstration ... we
+set the goal to the final achieved goal of the demonstration": with probability ``p`` an
+episode starts from the simulator state of a step drawn uniformly from a demonstration episode
+drawn uniformly from a demo set, with that demonstration's final achieved goal as its desired
+goal; otherwise it starts from the env's own reset.
+
+:class:`DemoStateReset` is a TorchRL :class:`~torchrl.envs.transforms.Transform` on a
+:class:`~torchrl_demo.envs.FetchEnv` (any Fetch or stacking task, batched in-process): the
+transform chooses, the env restores the recorded state (:meth:`FetchEnv.restore_copies`, the
+exact ``mj_setState`` restore of :mod:`torchrl_demo.envs.sim_state`). It acts on every reset,
+full or partial (a collector's automatic resets of finished copies pass a ``"_reset"`` mask), after
+the env's own reset, so the episode's time limit counts the usual number of steps from the demo
+state. For worker processes, give each worker its own transform (``make_fetch_env(...,
+demo_reset=...)`` does, with one random stream per worker). Never put it on an evaluation env.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+
+__all__ = ["DemoStateReset"]
+
+_ENTRIES = ("observation", "achieved_goal", "desired_goal", "is_success")
+
+
+class DemoStateReset(Transform):
+    """With probability ``p``, a reset copy starts from a demonstration state.
+
+    Args:
+        states: float64 ``[num_episodes, T, state_size]``, the recorded simulator state before each
+            step (a demo set's ``sim_state``).
+        final_goals: ``[num_episodes, goal_dim]``, each demonstration's final achieved goal (the
+            desired goal of an episode started from one of its states).
+
+    Keyword Args:
+        p: probability that a reset copy starts from a demonstration state, in ``[0, 1]``.
+        task: the task the demonstrations were recorded on; attaching the transform to an env of
+            another task is an error.
+        seed: seed of the transform's own random stream (``numpy.random.Generator``: which copies,
+            episodes and steps).
+
+    Attributes:
+        resets, demo_resets: counts of copies reset so far, and of those started from a demo state.
+        last: ``[(copy, episode, step), ...]`` of the latest reset's demo starts.
+
+    Build it from a demo set directory with :meth:`from_demo_set`.
+    """
+
+    def __init__(self, states: torch.Tensor, final_goals: torch.Tensor, *, p: float, task: str, seed: int = 0):
+        super().__init__(in_keys=[], out_keys=[])
+        if not 0.0 <= float(p) <= 1.0:
+            raise ValueError(f"DemoStateReset: p must be in [0, 1], got {p!r}.")
+        # numpy, not torch: the transform is pickled to worker processes, where torch tensors would
+        # travel through shared-memory file descriptors
+        states = np.ascontiguousarray(torch.as_tensor(states, dtype=torch.float64).numpy())
+        final_goals = np.ascontiguousarray(torch.as_tensor(final_goals, dtype=torch.float64).numpy())
+        if states.ndim != 3 or final_goals.ndim != 2 or final_goals.shape[0] != states.shape[0] or states.shape[0] < 1:
+            raise ValueError(
+                "DemoStateReset: states must be [num_episodes, T, state_size] and final_goals [num_episodes, goal_dim] "
+                f"with the same num_episodes >= 1, got {tuple(states.shape)} and {tuple(final_goals.shape)}."
+            )
+        if not (np.isfinite(states).all() and np.isfinite(final_goals).all()):
+            raise ValueError("DemoStateReset: the demonstration states or goals hold NaN or inf values.")
+        self.states, self.final_goals = states, final_goals
+        self.p, self.task, self.seed = float(p), str(task), int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        self.resets = self.demo_resets = 0
+        self.last: list[tuple[int, int, int]] = []
+
+    @classmethod
+    def from_demo_set(cls, path: str | Path, *, p: float, seed: int = 0, task: str | None = None) -> "DemoStateReset":
+        """The transform over the demo set at ``path`` (validated by
+        :func:`~torchrl_demo.data.demos.load_demo_set`; it must hold simulator states). ``task``,
+        if given, must be the set's task."""
+        from torchrl_demo.data.demos import DemoSetError, load_demo_set
+
+        episodes, metadata = load_demo_set(path, task=task)
+        if not metadata["has_sim_state"]:
+            raise DemoSetError(
+                f"{Path(path) / 'metadata.json'}: this demo set has no simulator states (has_sim_state is false); "
+                "resets to demonstration states need a set recorded by demos.collect."
+            )
+        return cls(episodes.get("sim_state"), episodes.get(("next", "achieved_goal"))[:, -1], p=p,
+                   task=metadata["task"], seed=seed)
+
+    def for_worker(self, worker: int) -> "DemoStateReset":
+        """A copy with the same demonstrations and its own random stream (one per worker process)."""
+        seed = int(np.random.SeedSequence(self.seed, spawn_key=(int(worker),)).generate_state(1, np.uint64)[0] >> 1)
+        return type(self)(self.states, self.final_goals, p=self.p, task=self.task, seed=seed)
+
+    def _fetch_env(self):
+        from torchrl_demo.envs.fetch import FetchEnv
+
+        parent = self.parent
+        base = parent.base_env if parent is not None else None
+        if not isinstance(base, FetchEnv):
+            raise TypeError(
+                f"DemoStateReset restores simulator states of a torchrl_demo FetchEnv, got {type(base).__name__}; "
+                "for worker processes give each worker's FetchEnv its own transform (make_fetch_env(..., demo_reset=...))."
+            )
+        return base
+
+    def _check(self, env) -> None:
+        from torchrl_demo.envs.sim_state import sim_state_size
+
+        if env.task != self.task:
+            raise ValueError(f"DemoStateReset: the demonstrations are of {self.task!r}, the env runs {env.task!r}.")
+        size = sim_state_size(env.gym_envs[0])
+        if self.states.shape[-1] != size:
+            raise ValueError(
+                f"DemoStateReset: the recorded states have {self.states.shape[-1]} entries, this {env.task} model's "
+                f"have {size} (recorded with another model or MuJoCo version?)."
+            )
+        goal_dim = env.gym_envs[0].observation_space["desired_goal"].shape[-1]
+        if self.final_goals.shape[-1] != goal_dim:
+            raise ValueError(
+                f"DemoStateReset: the demonstrations' goals have {self.final_goals.shape[-1]} entries, the env's {goal_dim}."
+            )
+
+    def set_container(self, container) -> None:
+        # attached to an env: refuse a demo set of another task (or model) before any episode
+        super().set_container(container)
+        parent = self.parent
+        if parent is not None and getattr(parent, "base_env", None) is not None:
+            self._check(self._fetch_env())
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        env = self._fetch_env()
+        n = len(env.gym_envs)
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        reset = list(range(n)) if mask is None else mask.reshape(n, -1).any(-1).nonzero().reshape(-1).tolist()
+        self.resets += len(reset)
+        self.last = []
+        if not reset or self.p == 0.0:
+            return tensordict_reset
+        chosen = [i for i, u in zip(reset, self.rng.random(len(reset))) if u < self.p]
+        if not chosen:
+            return tensordict_reset
+        k = len(chosen)
+        episode = self.rng.integers(self.states.shape[0], size=k)
+        step = self.rng.integers(self.states.shape[1], size=k)
+        env.restore_copies(chosen, self.states[episode, step], self.final_goals[episode])
+        self.demo_resets += k
+        self.last = list(zip(chosen, episode.tolist(), step.tolist()))
+        now = env.current_observation()
+        if not env.batch_size:  # unbatched: one copy
+            for key in _ENTRIES:
+                tensordict_reset.set(key, now.get(key))
+            return tensordict_reset
+        rows = torch.as_tensor(chosen)
+        for key in _ENTRIES:
+            value = tensordict_reset.get(key).clone()
+            value[rows] = now.get(key)[rows]
+            tensordict_reset.set(key, value)
+        return tensordict_reset
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(p={self.p}, task={self.task!r}, episodes={self.states.shape[0]}, "
+                f"steps={self.states.shape[1]}, seed={self.seed})")
