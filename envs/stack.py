@@ -264,6 +264,13 @@ class FetchStackEnv(MujocoFetchEnv, EzPickle):
         self._block_sites = [site(f"block_{x}") for x in self.block_names]
         self._target_sites = [site(f"target_{x}") for x in self.block_names]
         self._block_joints = [f"block_{x}:joint" for x in self.block_names]
+        self._obs_sites = np.array([site("robot0:grip"), *self._block_sites])
+        self._jacp = np.zeros((len(self._obs_sites), 3, self.model.nv))
+        self._jacr = np.zeros_like(self._jacp)
+        # Fetch's gripper_state: the last two joints named robot* (the fingers), as robot_get_obs
+        fingers = [n for n in self._model_names.joint_names if n.startswith("robot")][-2:]
+        self._finger_qpos = np.array([self.model.joint(n).qposadr[0] for n in fingers])
+        self._finger_dofs = np.array([self.model.joint(n).dofadr[0] for n in fingers])
         self._env_setup(initial_qpos=self.initial_qpos)
         self.initial_time = self.data.time
         self.initial_qpos = np.copy(self.data.qpos)
@@ -320,24 +327,23 @@ class FetchStackEnv(MujocoFetchEnv, EzPickle):
         return (base[None, :] + np.stack([np.zeros_like(heights)] * 2 + [heights], axis=-1)).reshape(-1)
 
     def _get_obs(self):
-        u, m, d = self._utils, self.model, self.data
+        # Fetch's quantities (generate_mujoco_observations), computed for the gripper and all blocks
+        # at once: one mj_jacSite per site (Fetch calls it twice) and cached ids instead of name
+        # lookups; tests check the numbers against FetchPickAndPlace's own _get_obs.
+        m, d = self.model, self.data
         dt = self.n_substeps * m.opt.timestep
-        grip_pos = u.get_site_xpos(m, d, "robot0:grip").copy()
-        grip_velp = u.get_site_xvelp(m, d, "robot0:grip") * dt
-        robot_qpos, robot_qvel = u.robot_get_obs(m, d, self._model_names.joint_names)
-        parts = [grip_pos, grip_velp, robot_qpos[-2:], robot_qvel[-2:] * dt]
-        positions = []
-        for name in self.block_names:
-            site = f"block_{name}"
-            pos = u.get_site_xpos(m, d, site).copy()
-            rot = rotations.mat2euler(u.get_site_xmat(m, d, site))
-            velp = u.get_site_xvelp(m, d, site) * dt - grip_velp
-            velr = u.get_site_xvelr(m, d, site) * dt
-            parts += [pos, rot, velp, velr, pos - grip_pos]
-            positions.append(pos)
+        for j, site in enumerate(self._obs_sites):
+            mujoco.mj_jacSite(m, d, self._jacp[j], self._jacr[j], site)
+        pos = d.site_xpos[self._obs_sites]  # [1 + N, 3] (a copy), gripper first
+        velp = (self._jacp @ d.qvel) * dt
+        velr = (self._jacr @ d.qvel) * dt
+        grip_pos, grip_velp = pos[0], velp[0]
+        rot = rotations.mat2euler(d.site_xmat[self._obs_sites[1:]].reshape(-1, 3, 3))
+        blocks = np.concatenate([pos[1:], rot, velp[1:] - grip_velp, velr[1:], pos[1:] - grip_pos], axis=-1)
+        gripper = [grip_pos, grip_velp, d.qpos[self._finger_qpos], d.qvel[self._finger_dofs] * dt]
         return {
-            "observation": np.concatenate(parts),
-            "achieved_goal": np.concatenate(positions),
+            "observation": np.concatenate(gripper + [blocks.reshape(-1)]),
+            "achieved_goal": pos[1:].reshape(-1),
             "desired_goal": self.goal.copy(),
         }
 

@@ -143,6 +143,40 @@ def test_one_block_observation_is_pick_and_place_regrouped():
     pp.close()
 
 
+def test_blocks_have_the_pick_and_place_object_physics():
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    ref = gym.make("FetchPickAndPlace-v4").unwrapped.model
+    m = _env(6).unwrapped.model
+    obj_geom, obj_body, obj_joint = ref.geom("object0"), ref.body("object0"), ref.joint("object0:joint")
+    for x in "ABCDEF":
+        g, b, j = m.geom(f"block_{x}"), m.body(f"block_{x}"), m.joint(f"block_{x}:joint")
+        for field in ("size", "type", "condim", "friction", "solref", "solimp", "solmix", "margin", "gap", "priority",
+                      "contype", "conaffinity", "matid"):  # fmt: skip
+            np.testing.assert_array_equal(getattr(g, field), getattr(obj_geom, field), err_msg=f"{x} {field}")
+        np.testing.assert_array_equal(b.mass, obj_body.mass)
+        np.testing.assert_allclose(b.inertia, obj_body.inertia, rtol=1e-12)
+        np.testing.assert_array_equal(j.type, obj_joint.type)
+        np.testing.assert_array_equal(m.dof_damping[j.dofadr[0] : j.dofadr[0] + 6], ref.dof_damping[obj_joint.dofadr[0]:][:6])
+        np.testing.assert_allclose(g.size, 0.025)  # a 5 cm cube
+    # the goal markers are sites (they never collide): one per block, in the block's colour
+    for k, x in enumerate("ABCDEF"):
+        assert m.site(f"target_{x}").bodyid[0] == 0
+        np.testing.assert_allclose(m.site_rgba[m.site(f"target_{x}").id, :3], m.geom_rgba[m.geom(f"block_{x}").id, :3])
+    xml = _env(2).unwrapped.model_xml()
+    assert 'name="block_B:joint"' in xml and 'name="target_B"' in xml and "block_C" not in xml
+
+
+def test_env_pickles_by_its_arguments():
+    u = FetchStackEnv(n_blocks=3, reward_type="step", min_block_distance=0.12)
+    v = pickle.loads(pickle.dumps(u))
+    assert (v.n_blocks, v.reward_type, v.min_block_distance) == (3, "step", 0.12)
+    a, _ = u.reset(seed=2)
+    b, _ = v.reset(seed=2)
+    np.testing.assert_array_equal(a["observation"], b["observation"])
+
+
 def test_split_helpers_torch_numpy_and_errors():
     obs = torch.arange(2 * 3 * stack_obs_dim(3), dtype=torch.float32).reshape(2, 3, -1)
     gripper, blocks = split_stack_observation(obs, 3)

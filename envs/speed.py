@@ -1,0 +1,78 @@
+"""Env steps per second of the stacking tasks, next to FetchPickAndPlace-v4 measured in the same run.
+
+    python -m envs.speed [--steps 1000] [--rounds 3] [--torchrl]
+
+One process, one thread, uniform random actions, resets at the time limit (counted in the time).
+The tasks are measured in interleaved rounds and the median round is printed, with the ratio to
+PickAndPlace, so that a loaded machine still gives comparable numbers. ``--torchrl`` also times
+``make_fetch_env(task, num_envs=1)`` (the TensorDict bookkeeping included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import gymnasium_robotics
+import numpy as np
+
+import envs  # noqa: F401  (registers FetchStack*)
+from torchrl_demo.envs.stack_layout import MAX_STACK_BLOCKS, stack_task_id
+
+
+def _gym_steps_per_s(env, steps: int, rng: np.random.Generator) -> float:
+    env.reset(seed=int(rng.integers(1 << 31)))
+    actions = rng.uniform(-1, 1, (steps, 4)).astype(np.float32)
+    start = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def _torchrl_steps_per_s(env, steps: int) -> float:
+    env.rollout(2, break_when_any_done=False)  # warm up
+    start = time.perf_counter()
+    env.rollout(steps, break_when_any_done=False)
+    return steps / (time.perf_counter() - start)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--torchrl", action="store_true", help="also time make_fetch_env(task, num_envs=1)")
+    args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    gym.register_envs(gymnasium_robotics)
+    tasks = ["FetchPickAndPlace-v4"] + [stack_task_id(n) for n in range(1, MAX_STACK_BLOCKS + 1)]
+    gym_envs = {t: gym.make(t) for t in tasks}
+    rl_envs = {}
+    if args.torchrl:
+        from torchrl_demo.envs import make_fetch_env
+
+        rl_envs = {t: make_fetch_env(t, num_envs=1, seed=0) for t in tasks}
+    rng = np.random.default_rng(0)
+    raw = {t: [] for t in tasks}
+    rl = {t: [] for t in tasks}
+    for _ in range(args.rounds):
+        for t in tasks:
+            raw[t].append(_gym_steps_per_s(gym_envs[t], args.steps, rng))
+            if args.torchrl:
+                rl[t].append(_torchrl_steps_per_s(rl_envs[t], args.steps))
+    ref = float(np.median(raw[tasks[0]]))
+    print(f"{'task':22s} {'gym steps/s':>12s} {'vs PickAndPlace':>16s}" + (f" {'make_fetch_env':>15s}" if args.torchrl else ""))
+    for t in tasks:
+        med = float(np.median(raw[t]))
+        line = f"{t:22s} {med:12.0f} {med / ref:16.2f}"
+        if args.torchrl:
+            line += f" {float(np.median(rl[t])):15.0f}"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
