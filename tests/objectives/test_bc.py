@@ -181,3 +181,11 @@ def test_both_losses_have_the_same_default_bc_weight_one_over_n_demo():
         keep = td["action"][demo, 0] > pi[demo, 0]
         expected = ((pi[demo] - td["action"][demo]).pow(2).sum(-1) * keep).sum() / n_demo
         assert torch.allclose(out_goal["loss_bc"], expected) and torch.allclose(out_bc["loss_bc"], expected)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_goal_ddpg_loss_outputs_stay_on_the_batch_device():
+    loss = linear_critic_loss(lambda_rl=1e-3).cuda()
+    out = loss(batch().cuda())
+    assert {v.device.type for v in out.values()} == {"cuda"} and out["demo_rows"] == 4

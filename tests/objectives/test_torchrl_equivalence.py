@@ -244,3 +244,17 @@ def test_combined_loss_weights_named_terms_and_refuses_collisions():
         CombinedLoss([])
     with pytest.raises(ValueError, match="target_range is required"):
         ClippedTD0Estimator(gamma=0.9, value_network=ddpg.actor_critic, target_range=None)
+
+
+def test_clipped_td0_in_td3():
+    from torchrl.data import Bounded
+    from torchrl.objectives import TD3Loss
+
+    policy, actor, critic = nets()
+    value = ValueOperator(critic, in_keys=["observation", "desired_goal", "action"])
+    td3 = TD3Loss(policy, value, action_spec=Bounded(LOW, HIGH, shape=(3,)))
+    td3.make_value_estimator(ClippedTD0Estimator, gamma=0.9, value_network=None, target_range=(-0.5, -0.4))
+    SoftUpdate(td3, tau=0.05)
+    td = batch(3)
+    td["next", "reward"].fill_(-1.0)  # y = -1 + 0.9 Q' with Q' near 0 at initialisation: clipped to -0.5
+    assert torch.equal(td3(td)["target_value"], torch.full((24,), -0.5))

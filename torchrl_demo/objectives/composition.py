@@ -139,7 +139,8 @@ def tie_target_buffers(loss: LossModule) -> LossModule:
     running statistics of an in-network normaliser stay frozen at their value when the loss was
     built. After this call a target buffer *is* its online buffer (shared storage: the updates
     of the normaliser are seen at once, as baselines' target networks share the normaliser).
-    Call it right after building the loss, before its first forward. Returns ``loss``.
+    Call it once the loss is on its device (``.to()`` makes new buffer tensors, which unties
+    them) and before its first forward (the loss caches its target parameters). Returns ``loss``.
     """
     tied = 0
     for name, _ in list(loss.named_children()):

@@ -60,6 +60,8 @@ class ClippedTD0Estimator(TD0Estimator):
         ddpg.make_value_estimator(ClippedTD0Estimator, gamma=0.98, value_network=ddpg.actor_critic,
                                   target_range=value_bounds(reward_fn.reward_range, 0.98))
 
+    (``TD3Loss`` computes the next values itself: pass ``value_network=None`` there.)
+
     Keyword Args:
         target_range: ``(lo, hi)``; required (use TorchRL's ``TD0Estimator`` for no clipping).
         gamma, value_network, ...: as TorchRL's :class:`~torchrl.objectives.value.TD0Estimator`.
