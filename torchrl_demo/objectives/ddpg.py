@@ -47,9 +47,9 @@ class GoalDDPGLoss(LossModule):
     :class:`ActionL2Loss` + :class:`QFilteredBCLoss` in a :class:`CombinedLoss`, ``SoftUpdate``;
     docs/guide.md) gives the same updates (``tests/objectives/test_torchrl_equivalence.py``) but
     is slower: ``bench/loss_speed.py`` (1 torch thread, 256 agent + 128 demo rows, 3x256 MLPs,
-    both paths in alternating blocks of 40 updates) measured the composition 1.42x and 1.63x
-    slower per update (49.6 vs 70.6 and 71.9 vs 117.3 ms, two runs on this project's 2-core
-    machine under load from other jobs), outside the 15 % the project accepts. The pieces cannot share
+    both paths in alternating blocks of 40 updates) measured the composition 1.42x, 1.63x and
+    1.65x slower per update (49.6 vs 70.6, 71.9 vs 117.3 and 72.7 vs 120.1 ms, three runs on this
+    project's 2-core machine under load from other jobs), outside the 15 % the project accepts. The pieces cannot share
     work: the action penalty and the BC term each run the actor again (TorchRL's actor loss does not
     expose ``pi(s)``) and the Q-filter asks the critic through a parameter swap, where this class
     computes ``pi(s)`` and ``Q(s, pi(s))`` once for the actor loss, the penalty, the filter and BC.
