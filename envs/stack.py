@@ -25,7 +25,8 @@ Episode:
   ``[g_A, g_B, ...]`` (3 N).
 - reward (threshold ``distance_threshold`` = 5 cm, ``within_k = ||x_k - g_k|| < 5 cm``):
   ``"sparse"``: ``min_k within_k`` in {0, 1}; ``"step"``: ``-1 + sum_k within_k`` in
-  {-1, ..., N - 1}. ``info["is_success"] = all_k within_k`` (1.0 / 0.0, as Fetch).
+  {-1, ..., N - 1}. ``info["is_success"] = all_k within_k`` (1.0 / 0.0, as Fetch; also
+  returned by ``reset``).
   ``compute_reward`` is vectorised over any batch shape ``[..., 3 N]`` (HER).
 - observation: see :mod:`torchrl_demo.envs.stack_layout` (``10 + 15 N``: gripper, then one
   15-entry slot per block; the same quantities as Fetch's ``_get_obs``). One difference from
@@ -320,6 +321,13 @@ class FetchStackEnv(MujocoFetchEnv, EzPickle):
             self._utils.set_joint_qpos(self.model, self.data, joint, [*xy, self.height_offset, 1.0, 0.0, 0.0, 0.0])
         mujoco.mj_forward(self.model, self.data)
         return True
+
+    def reset(self, *, seed=None, options=None):
+        """As Fetch's reset, and ``info["is_success"]`` of the start state (Fetch returns ``{}``;
+        with one block the start is already a success)."""
+        obs, info = super().reset(seed=seed, options=options)
+        info["is_success"] = self._is_success(obs["achieved_goal"], self.goal)
+        return obs, info
 
     def _sample_goal(self):
         base = self.data.site_xpos[self._block_sites[0]].copy()  # block A's start

@@ -217,6 +217,18 @@ def test_goal_is_a_tower_on_block_a_start():
         np.testing.assert_allclose(ag[:, 2], top + 0.025, atol=2e-4)
 
 
+def test_reset_reports_success_of_the_start():
+    _, info = _env(1).reset(seed=0)
+    assert info["is_success"] == 1.0  # one block: the tower is block A where it starts
+    _, info = _env(3).reset(seed=0)
+    assert info["is_success"] == 0.0
+    from torchrl_demo.envs import make_fetch_env
+
+    env = make_fetch_env("FetchStack1-v0", num_envs=2, seed=0)
+    assert env.reset()["is_success"].tolist() == [1.0, 1.0]
+    env.close()
+
+
 def test_starts_never_overlap_or_touch_over_many_resets():
     env = _env(6)
     u = env.unwrapped
