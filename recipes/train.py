@@ -209,12 +209,12 @@ def main(cfg: Config) -> dict:
         if c.collector is not None:  # fresh episodes, not a replay of the first epoch's goals
             c.env.set_seed(cfg.train.seed + 1000 * start_epoch)
             c.collector.reset()
-    tracker = Tracker(
-        uri=uri,
-        experiment=cfg.log.experiment or cfg.env.task,
+    tracker = Tracker(  # a TorchRL Logger: the run directory first, then MLflow (recipes/tracking.py)
+        cfg.log.experiment or cfg.env.task,
+        uri,
+        log_dir=cfg.log.out_dir,
         run_name=cfg.log.run_name or f"{cfg.log.method}-{cfg.env.task}-s{cfg.train.seed}",
-        out_dir=cfg.log.out_dir,
-        resume_run_id=cfg.log.resume,
+        run_id=cfg.log.resume,
     )
     if not cfg.log.resume:
         tags = {"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit()}
@@ -224,12 +224,22 @@ def main(cfg: Config) -> dict:
             tags.update(demo_set=cfg.demo.path, demo_success_rate=c.demo_metadata["success_rate"],
                         demo_episodes=c.demo_metadata["num_episodes"])
         tracker.set_tags(tags)
-        tracker.log_params(flatten(cfg))
+        tracker.log_hparams(flatten(cfg))
         if c.demo_metadata is not None:
             tracker.log_artifact(Path(cfg.demo.path) / "metadata.json", "demos")
-    elif pending_metrics is not None and _step(cfg, env_steps, updates) not in tracker.logged_steps("train/epoch"):
-        # killed after saving its state but before logging that epoch: log it now, exactly once
-        tracker.log_metrics(pending_metrics, step=_step(cfg, env_steps, updates))
+    else:
+        # params are set once per run: the options a resumption may change are tags resume/<n>/<option>
+        saved, given = extra["config"], flatten(cfg)
+        changed = {
+            k: (saved.get(k), given.get(k))
+            for k in RESUMABLE_CHANGES
+            if k != "log.resume" and saved.get(k) != given.get(k)
+        }
+        tracker.log_resume(changed, epoch=start_epoch)
+        if pending_metrics is not None:
+            # killed after saving its state but before logging that epoch: log it now (the tracker logs
+            # each (key, step) once, so a row that did reach it is not duplicated)
+            tracker.log_metrics(pending_metrics, step=_step(cfg, env_steps, updates))
     run_dir = tracker.run_dir
     ckpt = run_dir / "checkpoint.pt"
     video_env = FetchEnv(cfg.env.task, render_mode="rgb_array") if cfg.log.video_every else None
@@ -332,6 +342,7 @@ def main(cfg: Config) -> dict:
         tracker.end(status)
     return {
         "run_id": tracker.run_id,
+        "mlflow_run_id": tracker.mlflow_run_id,  # the same as run_id unless the store was unreachable at the start
         "tracking_uri": uri,
         "tracking_online": tracker.online,
         "final_success": history[-1]["eval/success_rate"],

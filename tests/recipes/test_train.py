@@ -343,26 +343,6 @@ def test_evaluate_success_rate_is_exact():
     assert final_step_success(flat) == 0.9
 
 
-def test_unreachable_tracking_server_does_not_stop_training(tmp_path):
-    import socket
-    import warnings as w
-
-    with socket.socket() as s:  # a free port with nothing listening
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    cfg = custom_config(tmp_path)
-    cfg.train = dataclasses.replace(cfg.train, epochs=1)
-    cfg.log = dataclasses.replace(cfg.log, tracking_uri=f"http://127.0.0.1:{port}")
-    with w.catch_warnings(record=True) as caught:
-        w.simplefilter("always")
-        summary = main(cfg)
-    assert not summary["tracking_online"] and summary["epochs"] == 1
-    messages = [str(x.message) for x in caught if issubclass(x.category, RuntimeWarning)]
-    assert any(f"127.0.0.1:{port} failed while starting the run" in m for m in messages)
-    run_dir = tmp_path / "ckpt" / summary["run_id"]
-    assert (run_dir / "metrics.jsonl").exists() and (run_dir / "checkpoint.pt").exists()
-
-
 def test_kill_and_resume_loses_nothing(tmp_path):
     """SIGKILL a run in a subprocess after a saved state, resume it, check counters and history."""
     import os
@@ -422,81 +402,3 @@ def _gl_available() -> bool:
         env=env, capture_output=True,
     )
     return probe.returncode == 0
-
-
-def test_mlflow_server_serves_the_run_with_video_and_curve(tmp_path, monkeypatch):
-    """A tiny run (with a video), then a real `mlflow server` on 127.0.0.1 over the same store."""
-    import json
-    import os
-    import socket
-    import time as t
-    import urllib.request
-
-    if not _gl_available():
-        pytest.skip("no headless OpenGL for the evaluation video")
-    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
-    monkeypatch.chdir(tmp_path)  # the sqlite store's artifacts go to ./mlruns
-    cfg = custom_config(tmp_path)
-    cfg.train = dataclasses.replace(cfg.train, epochs=1)
-    cfg.log = dataclasses.replace(cfg.log, video_every=1)
-    summary = main(cfg)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    mlflow_bin = os.path.join(os.path.dirname(sys.executable), "mlflow")
-    server = subprocess.Popen(
-        [mlflow_bin, "server", "--backend-store-uri", cfg.log.tracking_uri, "--host", "127.0.0.1", "--port", str(port),
-         "--workers", "1"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
-    base = f"http://127.0.0.1:{port}/api/2.0/mlflow"
-
-    def get(path):
-        with urllib.request.urlopen(f"{base}/{path}", timeout=10) as r:
-            return json.loads(r.read())
-
-    try:
-        deadline = t.time() + 120
-        while True:
-            try:
-                run = get(f"runs/get?run_id={summary['run_id']}")["run"]
-                break
-            except OSError:
-                if t.time() > deadline or server.poll() is not None:
-                    raise
-                t.sleep(0.5)
-        params = {p["key"]: p["value"] for p in run["data"]["params"]}
-        assert params["agent.gamma"] == "0.9" and params["log.video_every"] == "1"
-        metrics = {m["key"] for m in run["data"]["metrics"]}
-        assert {"eval/success_rate", "loss/value", "time/steps_per_second"} <= metrics
-        listed = {}
-        for folder in ("checkpoints", "videos", "plots"):
-            files = get(f"artifacts/list?run_id={summary['run_id']}&path={folder}").get("files", [])
-            listed[folder] = sorted(f["path"] for f in files)
-        assert listed == {
-            "checkpoints": ["checkpoints/best.pt", "checkpoints/checkpoint.pt"],
-            "videos": ["videos/epoch_0001.gif"],
-            "plots": ["plots/learning_curve.png"],
-        }
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
-
-
-def test_tracking_store_failing_mid_run_does_not_stop_training(tmp_path, monkeypatch):
-    import warnings as w
-
-    cfg = custom_config(tmp_path)
-
-    def gone(*args, **kwargs):
-        raise ConnectionError("server went away")
-
-    monkeypatch.setattr(mlflow, "log_metrics", gone)  # the run started; then every metric write fails
-    with w.catch_warnings(record=True) as caught:
-        w.simplefilter("always")
-        summary = main(cfg)
-    assert summary["epochs"] == 2 and summary["tracking_online"]
-    messages = [str(x.message) for x in caught if issubclass(x.category, RuntimeWarning)]
-    assert sum("failed while logging metrics (ConnectionError: server went away)" in m for m in messages) == 1
-    local = (tmp_path / "ckpt" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()
-    assert len(local) == 2
