@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import types
+import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 
@@ -81,8 +84,10 @@ class DemoConfig:
     batch_size: int = 128
     """Demo rows added to every batch (N_D), relabelled by their own HER sampler."""
     collect_missing: bool = False
-    """If `path` does not exist, make it first: 100 episodes of the default scripted demonstrator, seed 0
-    (python -m demos.collect --task TASK --episodes 100 --out PATH)."""
+    """If `path` is the task's default demo set (recipes.presets.default_demo_path, e.g.
+    demos/data/push_100) and does not exist, make it first: 100 episodes of the default scripted
+    demonstrator, seed 0 (python -m demos.collect --task TASK --episodes 100 --out PATH). Any other
+    missing `path` is an error."""
 
 
 @dataclass
@@ -90,11 +95,14 @@ class TrainConfig:
     epochs: int = 50
     """Number of epochs (each: `cycles` cycles, then an evaluation)."""
     cycles: int = 50
-    """Cycles per epoch (each: collect episodes, `updates_per_cycle` updates, one target update)."""
+    """Cycles per epoch (each: collect episodes, `Config.updates_per_cycle()` updates, one target update)."""
     episodes_per_env: int = 1
     """Episodes collected by each training env per cycle."""
-    updates_per_cycle: int = 40
-    """Gradient steps per cycle (baselines' n_batches)."""
+    updates_per_step: float = 0.4
+    """Update-to-data ratio: gradient steps per collected env step (baselines: 40 updates per cycle of
+    2 episodes x 50 steps). A cycle makes updates_per_step x env.num_envs x train.episodes_per_env x
+    env.max_episode_steps updates (must be a whole number), so more envs or episodes keep the ratio;
+    an offline cycle (train.collect=False) makes as many as an online cycle would."""
     batch_size: int = 256
     """Transitions per gradient step."""
     buffer_size: int = 1_000_000
@@ -156,6 +164,22 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     log: LogConfig = field(default_factory=LogConfig)
 
+    def env_steps_per_cycle(self) -> int:
+        """Env steps a cycle collects: env.num_envs x train.episodes_per_env x env.max_episode_steps."""
+        return self.env.num_envs * self.train.episodes_per_env * self.env.max_episode_steps
+
+    def updates_per_cycle(self) -> int:
+        """Gradient steps per cycle: train.updates_per_step x :meth:`env_steps_per_cycle` (whole, see validate)."""
+        return round(self.train.updates_per_step * self.env_steps_per_cycle())
+
+    def validate(self) -> None:
+        """Raises :class:`ConfigError` listing every bad value with its flag and what it allows: the
+        field's type and choices, its range (:data:`RANGES`), the rules between fields, and the paths
+        that must exist. ``recipes.train.cli`` and ``recipes.train.main`` call it before building anything."""
+        problems = config_problems(self)
+        if problems:
+            raise ConfigError("invalid options:\n  " + "\n  ".join(problems))
+
 
 # Options that may differ between a run and its resumption.
 RESUMABLE_CHANGES = (
@@ -173,3 +197,167 @@ def flatten(cfg, prefix: str = "") -> dict[str, object]:
         else:
             out[f"{prefix}{f.name}"] = value
     return out
+
+
+class ConfigError(ValueError):
+    """A config value that is not allowed; the message names each bad flag and what it allows."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """Allowed values of a number: ``low <= x <= high`` (strict at an ``open`` end; None: unbounded)."""
+
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    open_high: bool = False
+
+    def __contains__(self, x: float) -> bool:
+        if self.low is not None and (x <= self.low if self.open_low else x < self.low):
+            return False
+        return self.high is None or (x < self.high if self.open_high else x <= self.high)
+
+    def __str__(self) -> str:
+        if self.low is not None and self.high is not None:
+            return f"in {'(' if self.open_low else '['}{self.low:g}, {self.high:g}{')' if self.open_high else ']'}"
+        if self.low is not None:
+            return f"{'>' if self.open_low else '>='} {self.low:g}"
+        return f"{'<' if self.open_high else '<='} {self.high:g}"
+
+
+_COUNT, _COUNT0, _POSITIVE, _PROB = Range(1), Range(0), Range(0, open_low=True), Range(0, 1)
+
+# The range of every number in the config (None, where a field allows it, is always accepted).
+# tests/recipes/test_config.py checks that every int/float field has one.
+RANGES: dict[str, Range] = {
+    "env.num_envs": _COUNT,
+    "env.max_episode_steps": _COUNT,
+    "her.k": _COUNT0,  # 0: no relabelling
+    "agent.hidden": _COUNT,  # each width; () is a linear network
+    "agent.gamma": Range(0, 1, open_low=True, open_high=True),
+    "agent.polyak": _PROB,
+    "agent.actor_lr": _POSITIVE,
+    "agent.critic_lr": _POSITIVE,
+    "agent.weight_decay": _COUNT0,
+    "agent.action_l2": _COUNT0,
+    "agent.norm_eps": _POSITIVE,
+    "agent.norm_clip": _POSITIVE,
+    "agent.lambda_rl": _COUNT0,
+    "agent.lambda_bc": _COUNT0,  # 0: no BC loss
+    "explore.noise_scale": _COUNT0,
+    "explore.random_eps": _PROB,
+    "demo.batch_size": _COUNT,
+    "train.epochs": _COUNT,
+    "train.cycles": _COUNT,
+    "train.episodes_per_env": _COUNT,
+    "train.updates_per_step": _POSITIVE,  # and a whole number of updates per cycle (config_problems)
+    "train.batch_size": _COUNT,
+    "train.buffer_size": _COUNT,  # and at least one cycle's env steps (config_problems)
+    "train.target_success": _PROB,
+    "train.seed": _COUNT0,
+    "train.threads": _COUNT,
+    "train.state_every": _COUNT0,  # 0: never
+    "eval.n_test_rollouts": _COUNT,
+    "eval.num_envs": _COUNT,
+    "log.video_every": _COUNT0,  # 0: no videos
+}
+
+
+def flag(key: str) -> str:
+    """The command-line flag of a flat field name: ``train.updates_per_step`` -> ``--train.updates-per-step``."""
+    return "--" + key.replace("_", "-")
+
+
+def _type_problem(value, annotation) -> str | None:
+    """What is wrong with ``value`` for a field annotated ``annotation`` (None: nothing)."""
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is Literal:
+        return None if value in args else "must be one of " + ", ".join(map(str, args))
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (annotation,) = [a for a in args if a is not type(None)]
+        return _type_problem(value, annotation)
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return "must be a sequence of integers"
+        return next((_type_problem(v, args[0]) for v in value if _type_problem(v, args[0])), None)
+    checks = {
+        bool: (lambda v: isinstance(v, bool), "must be true or false"),
+        int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "must be an integer"),
+        float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "must be a number"),
+        str: (lambda v: isinstance(v, str), "must be a string"),
+    }
+    if annotation not in checks:
+        raise TypeError(f"config_problems: no check for fields of type {annotation!r}; add one.")
+    ok, why = checks[annotation]
+    return None if ok(value) else why
+
+
+def config_problems(cfg: Config) -> list[str]:
+    """One line per bad value of ``cfg``, naming its flag and what it allows (see :meth:`Config.validate`)."""
+    problems, bad = [], set()
+    for section in dataclasses.fields(cfg):
+        part = getattr(cfg, section.name)
+        hints = typing.get_type_hints(type(part))
+        for f in dataclasses.fields(part):
+            key, value = f"{section.name}.{f.name}", getattr(part, f.name)
+            why = _type_problem(value, hints[f.name])
+            allowed = RANGES.get(key)
+            if why is None and allowed is not None and value is not None:
+                if any(v not in allowed for v in (value if isinstance(value, tuple) else (value,))):
+                    why = f"must be {allowed}" + (" (each width)" if isinstance(value, tuple) else "")
+            if why is not None:
+                problems.append(f"{flag(key)} {value!r}: {why}")
+                bad.add(key)
+
+    def valid(*keys: str) -> bool:  # the rules below read only fields that passed the checks above
+        return not bad.intersection(keys)
+
+    env, train, demo, agent = cfg.env, cfg.train, cfg.demo, cfg.agent
+    per_cycle = ("env.num_envs", "train.episodes_per_env", "env.max_episode_steps")
+    steps = cfg.env_steps_per_cycle() if valid(*per_cycle) else None
+    updates = train.updates_per_step * steps if steps is not None and valid("train.updates_per_step") else None
+    if updates is not None and (abs(updates - round(updates)) > 1e-6 or round(updates) < 1):
+        near = max(1, round(updates))
+        problems.append(
+            f"{flag('train.updates_per_step')} {train.updates_per_step!r}: gives {updates:g} updates per cycle of "
+            f"{steps} env steps ({flag('env.num_envs')} {env.num_envs} x {flag('train.episodes_per_env')} "
+            f"{train.episodes_per_env} x {flag('env.max_episode_steps')} {env.max_episode_steps}); it must give a "
+            f"whole number >= 1, e.g. {near / steps:g} for {near}"
+        )
+    if steps is not None and valid("train.collect", "train.buffer_size") and train.collect and train.buffer_size < steps:
+        problems.append(
+            f"{flag('train.buffer_size')} {train.buffer_size}: must hold at least one cycle's episodes "
+            f"(>= {steps} transitions)"
+        )
+    bc = agent.lambda_bc is None or agent.lambda_bc > 0  # None: 1/N_D
+    if valid("demo.path", "agent.lambda_bc", "train.collect") and demo.path is None and (bc or not train.collect):
+        why = f"agent.lambda_bc={agent.lambda_bc}" if bc else "train.collect=False (offline BC)"
+        problems.append(f"{flag('demo.path')}: {why} needs demonstrations: set --demo.path")
+    if valid("demo.path", "demo.collect_missing", "env.task") and demo.path is not None and not Path(demo.path).exists():
+        from recipes.presets import default_demo_path  # presets import this module
+
+        default = default_demo_path(env.task)
+        if not (demo.collect_missing and Path(demo.path).resolve() == Path(default).resolve()):
+            hint = (f"; {flag('demo.collect_missing')} makes only the task's default set, {default}"
+                    if demo.collect_missing else "")
+            problems.append(
+                f"{flag('demo.path')} {demo.path}: does not exist; make it with `python -m demos.collect --task "
+                f"{env.task} --episodes 100 --out {demo.path}`{hint}"
+            )
+    if valid("log.method", "agent.init_actor") and cfg.log.method == "bc_her" and agent.init_actor is None:
+        problems.append(
+            f"{flag('agent.init_actor')}: method bc_her starts from a BC policy: pass --agent.init-actor "
+            "runs/<bc_run_id>/best.pt"
+        )
+    if valid("agent.init_actor") and agent.init_actor is not None and not Path(agent.init_actor).is_file():
+        problems.append(f"{flag('agent.init_actor')} {agent.init_actor}: no checkpoint at {agent.init_actor}")
+    if valid("log.resume", "log.out_dir") and cfg.log.resume is not None and not (
+        Path(cfg.log.out_dir) / cfg.log.resume
+    ).is_dir():
+        problems.append(
+            f"{flag('log.resume')} {cfg.log.resume}: no run directory {Path(cfg.log.out_dir) / cfg.log.resume} "
+            f"(runs are in {flag('log.out_dir')} {cfg.log.out_dir})"
+        )
+    return problems

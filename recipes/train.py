@@ -27,7 +27,7 @@ from torchrl.collectors import Collector
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
-from recipes.config import RESUMABLE_CHANGES, Config, flatten
+from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, flatten
 from recipes.plot import plot_curves
 from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
@@ -79,13 +79,9 @@ def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float):
 
 def build(cfg: Config) -> Components:
     """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
+    cfg.validate()  # every value, the demo set and the checkpoints to start from, before anything is built
     _check_episode_length(cfg)
-    bc = cfg.agent.lambda_bc is None or cfg.agent.lambda_bc > 0  # None: 1/N_D
-    if cfg.demo.path is None and (bc or not cfg.train.collect):
-        why = f"agent.lambda_bc={cfg.agent.lambda_bc}" if bc else "train.collect=False (offline BC)"
-        raise ValueError(f"{why} needs demonstrations: set --demo.path.")
-    if cfg.log.method == "bc_her" and cfg.agent.init_actor is None:
-        raise ValueError("method bc_her starts from a BC policy: pass --agent.init-actor runs/<bc_run_id>/best.pt.")
+    # validate() allows a missing demo.path only for the task's default set with demo.collect_missing
     if cfg.demo.path is not None and cfg.demo.collect_missing and not Path(cfg.demo.path).exists():
         _collect_default_demos(cfg.env.task, cfg.demo.path)
     torch.manual_seed(cfg.train.seed)
@@ -126,7 +122,7 @@ def build(cfg: Config) -> Components:
     buffer = TensorDictReplayBuffer(
         storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size
     )
-    frames = cfg.env.num_envs * cfg.train.episodes_per_env * cfg.env.max_episode_steps
+    frames = cfg.env_steps_per_cycle()
     collector = None
     if cfg.train.collect:
         collector = Collector(
@@ -187,9 +183,11 @@ def _check_episode_length(cfg: Config) -> None:
 
 def main(cfg: Config) -> dict:
     """Trains, logs to MLflow, and returns a summary (final/best success, env steps, run id)."""
+    cfg.validate()  # before anything is read or built (build validates again, for direct callers)
     c = build(cfg)
     uri = cfg.log.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
     T = cfg.env.max_episode_steps
+    n_updates = cfg.updates_per_cycle()  # train.updates_per_step x the env steps of a cycle
     history: list[dict] = []
     env_steps = updates = start_epoch = 0
     best = -1.0
@@ -268,11 +266,11 @@ def main(cfg: Config) -> dict:
                 # learn: n gradient steps on relabelled batches (+ N_D demo rows), then one target update
                 terms.append(
                     update(
-                        c.loss, c.optim, learn_from, cfg.train.updates_per_cycle, demo_buffer=demo_rows,
+                        c.loss, c.optim, learn_from, n_updates, demo_buffer=demo_rows,
                         batch_size=agent_rows, demo_batch_size=cfg.demo.batch_size,
                     )
                 )
-                updates += cfg.train.updates_per_cycle
+                updates += n_updates
                 if c.collector is not None:
                     c.collector.update_policy_weights_()
             ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T)
@@ -356,7 +354,15 @@ def main(cfg: Config) -> dict:
 
 
 def cli(args: list[str] | None = None) -> Config:
-    return tyro.extras.overridable_config_cli(presets(), args=args, description=__doc__)
+    """The config of a preset and flags (``args``, default ``sys.argv[1:]``), validated: a bad value
+    exits with status 2 and a message naming its flag and what it allows, before anything is built."""
+    cfg = tyro.extras.overridable_config_cli(presets(), args=args, description=__doc__)
+    try:
+        cfg.validate()
+    except ConfigError as err:
+        print(f"recipes.train: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return cfg
 
 
 if __name__ == "__main__":

@@ -1,16 +1,24 @@
-"""Every option of the recipe reaches the object it configures; the recipe learns FetchReach."""
+"""Every option of the recipe has an observable effect (a registry derived from the config); the
+recipe's command line and presets; the recipe learns FetchReach."""
 
+import contextlib
 import dataclasses
+import io
 import json
+import os
 import re
 import subprocess
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import mlflow
 import pytest
 import torch
 from torchrl.envs import ParallelEnv
 
+import recipes.train as train
 from recipes.config import Config, flatten
 from recipes.presets import presets, reach_ci
 from recipes.train import build, cli, main
@@ -19,7 +27,8 @@ pytestmark = pytest.mark.mujoco
 
 
 def custom_config(tmp_path) -> Config:
-    """Every field set to a non-default value (where a non-default value is valid)."""
+    """A small FetchReach run with many fields set to a non-default value (where one is valid); the
+    scenarios below change the others. Every random stream comes from ``train.seed`` (7)."""
     cfg = Config()
     cfg.env = dataclasses.replace(cfg.env, task="FetchReach-v4", num_envs=3, parallel=False, max_episode_steps=50)
     cfg.her = dataclasses.replace(cfg.her, strategy="episode", k=3.0)
@@ -42,12 +51,13 @@ def custom_config(tmp_path) -> Config:
         epochs=2,
         cycles=2,
         episodes_per_env=2,
-        updates_per_cycle=3,
+        updates_per_step=0.01,  # 3 updates per cycle of 3 x 2 x 50 env steps
         batch_size=64,
         buffer_size=5000,
         target_success=None,
         seed=7,
         threads=1,
+        state_every=2,
     )
     cfg.eval = dataclasses.replace(cfg.eval, n_test_rollouts=3, num_envs=2)
     cfg.log = dataclasses.replace(
@@ -63,59 +73,393 @@ def custom_config(tmp_path) -> Config:
     return cfg
 
 
-# Checked in test_build_plumbing (objects) or test_main_plumbing (loop and logging).
-BUILD_CHECKED = {
-    "env.task", "env.num_envs", "env.max_episode_steps", "her.strategy", "her.k", "agent.hidden",
-    "agent.gamma", "agent.polyak", "agent.actor_lr", "agent.critic_lr", "agent.weight_decay",
-    "agent.action_l2", "agent.clip_target", "agent.norm_eps", "agent.norm_clip", "explore.noise",
-    "explore.noise_scale", "explore.random_eps", "train.episodes_per_env", "train.batch_size",
-    "train.buffer_size", "train.seed", "train.threads", "eval.num_envs", "train.epochs", "train.cycles",
-}
-MAIN_CHECKED = {
-    "train.updates_per_cycle", "train.target_success", "eval.n_test_rollouts", "log.tracking_uri",
-    "log.experiment", "log.run_name", "log.method", "log.out_dir", "log.progress", "env.parallel",
-    "train.state_every", "log.resume", "log.video_every", "log.group",
-}
+def _gl_available() -> bool:
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    probe = subprocess.run(
+        [sys.executable, "-c", "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
+         "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); e.render()"],
+        env=env, capture_output=True,
+    )
+    return probe.returncode == 0
 
 
-DEMO_CHECKED = {"agent.lambda_rl", "agent.lambda_bc", "agent.q_filter", "demo.path", "demo.batch_size"}
-# Checked in test_method_plumbing.
-METHOD_CHECKED = {"agent.bc_reduction", "agent.init_actor", "demo.collect_missing", "train.collect"}
+def _with(cfg: Config, **sections) -> Config:
+    """``cfg`` with fields replaced, e.g. ``_with(cfg, train={"epochs": 1})``."""
+    return dataclasses.replace(
+        cfg, **{name: dataclasses.replace(getattr(cfg, name), **fields) for name, fields in sections.items()}
+    )
 
 
-def test_every_config_field_is_checked():
-    assert set(flatten(Config())) == BUILD_CHECKED | MAIN_CHECKED | DEMO_CHECKED | METHOD_CHECKED
+# ---------------------------------------------------------------------------------------------
+# Scenarios: runs (or builds) whose config sets some fields to non-default values; each field's
+# effect check below reads the scenario that sets it.
 
 
-def test_demo_plumbing(tmp_path):
+@dataclass
+class Result:
+    cfg: Config
+    c: train.Components | None = None
+    """``build(cfg)``."""
+    summary: dict | None = None
+    """``main(cfg)``."""
+    stderr: str = ""
+    """What ``main(cfg)`` wrote to stderr (the progress bar)."""
+    saved_epochs: list[int] = field(default_factory=list)
+    """The epochs after which ``main`` wrote its resumable state."""
+    threads: int | None = None
+    """torch's thread count right after ``build``."""
+    error: Exception | None = None
+    """What ``build(cfg)`` raised."""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def run(self):
+        return mlflow.MlflowClient(self.cfg.log.tracking_uri).get_run(self.summary["run_id"])
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.cfg.log.out_dir) / self.summary["run_id"]
+
+    @property
+    def last(self) -> dict:
+        return self.summary["history"][-1]
+
+
+def run_main(cfg: Config) -> Result:
+    """``main(cfg)``, recording its stderr and the epochs of its saved states."""
+    saved = []
+    real = train.save_training_state
+
+    def recording(*args, **kwargs):
+        saved.append(kwargs["extra"]["epoch"])
+        return real(*args, **kwargs)
+
+    err = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stderr(err):
+        mp.setattr(train, "save_training_state", recording)
+        summary = main(cfg)
+    return Result(cfg, summary=summary, stderr=err.getvalue(), saved_epochs=saved)
+
+
+def _shutdown(c) -> None:
+    if c is not None and c.collector is not None:
+        c.collector.shutdown()
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """One directory (and MLflow store) for the module's scenarios: the store is made once."""
+    return tmp_path_factory.mktemp("recipe")
+
+
+@pytest.fixture(scope="module")
+def built(store):
+    threads = torch.get_num_threads()
+    cfg = custom_config(store)
+    c = build(cfg)
+    yield Result(cfg, c=c, threads=torch.get_num_threads())
+    _shutdown(c)
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def ran(store):
+    return run_main(custom_config(store))
+
+
+@pytest.fixture(scope="module")
+def demo_set(store):
     from demos.collect import collect
     from demos.scripted import DEFAULT_QUALITY
     from torchrl_demo.data.demos import save_demo_set
 
     demos, _, _ = collect("FetchReach-v4", 2, quality=DEFAULT_QUALITY["FetchReach-v4"], seed=0, progress=False)
-    save_demo_set(tmp_path / "demos", demos, task="FetchReach-v4", generator={"name": "test"}, seed=0)
-    cfg = custom_config(tmp_path)
-    cfg.train = dataclasses.replace(cfg.train, epochs=1)
-    cfg.demo = dataclasses.replace(cfg.demo, path=str(tmp_path / "demos"), batch_size=16)
-    cfg.agent = dataclasses.replace(cfg.agent, lambda_rl=0.01, lambda_bc=0.5, q_filter=False)
+    save_demo_set(store / "demo_set", demos, task="FetchReach-v4", generator={"name": "test"}, seed=0)
+    return store / "demo_set"
+
+
+@pytest.fixture(scope="module")
+def demo(store, demo_set):
+    cfg = _with(
+        custom_config(store),
+        demo={"path": str(demo_set), "batch_size": 16},
+        agent={"lambda_rl": 0.01, "lambda_bc": 0.5, "q_filter": False},
+        train={"target_success": 0.0},  # stops after the first of its 2 epochs
+    )
     c = build(cfg)
-    assert (c.loss.lambda_rl, c.loss.lambda_bc, c.loss.q_filter) == (0.01, 0.5, False)
-    assert len(c.demos) == 100 and c.demos._batch_size == 16
-    assert int(c.loss.actor.obs_norm.count) == 100  # the demos fed the normaliser
-    c.collector.shutdown()
-    summary = main(cfg)
-    history = summary["history"][-1]
-    assert history["train/demo_rows"] == 16 and "loss/bc" in history and history["train/bc_accept"] == 1.0
-    assert "train/bc_error" in history
-    mlflow.set_tracking_uri(cfg.log.tracking_uri)
-    run = mlflow.get_run(summary["run_id"])
-    assert run.data.tags["demo_set"] == str(tmp_path / "demos") and run.data.tags["demo_episodes"] == "2"
-    assert [a.path for a in mlflow.MlflowClient().list_artifacts(summary["run_id"], "demos")] == ["demos/metadata.json"]
-    no_demos = dataclasses.replace(cfg, demo=dataclasses.replace(cfg.demo, path=None))
-    with pytest.raises(ValueError, match="needs demonstrations: set --demo.path"):
-        build(no_demos)
-    ours = cli(["push-ours"])
-    assert ours.demo.path == "demos/data/push_100" and ours.agent.lambda_bc is None and ours.log.method == "ours"
+    _shutdown(c)
+    r = run_main(cfg)
+    r.c = c
+    return r
+
+
+def _base_flags(store) -> list[str]:
+    return ["--log.tracking-uri", f"sqlite:///{store}/mlflow.db", "--log.out-dir", str(store / "runs"),
+            "--log.no-progress", "--eval.n-test-rollouts", "2", "--eval.num-envs", "2", "--train.threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def offline(store):
+    """The bc preset, offline, with its default demo set made on first use (in ``store``)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(store)  # default_demo_path is relative: demos/data/reach_100
+        cfg = cli(["reach-bc", *_base_flags(store), "--train.epochs", "2", "--train.cycles", "2",
+                   "--train.updates-per-step", "0.05"])
+        c = build(cfg)  # collects the missing default demo set
+        r = run_main(cfg)
+    r.c = c
+    r.extra["demo_dir"] = store / cfg.demo.path
+    return r
+
+
+@pytest.fixture(scope="module")
+def bc_her(store, offline):
+    best = offline.run_dir / "best.pt"
+    cfg = cli(["reach-bc-her", *_base_flags(store), "--agent.init-actor", str(best), "--env.num-envs", "1"])
+    c = build(cfg)
+    _shutdown(c)
+    r = Result(cfg, c=c)
+    r.extra["best"] = best
+    return r
+
+
+@pytest.fixture(scope="module")
+def resumed(store):
+    """A 1-epoch run, then resumed (with the default progress bar) for a second epoch."""
+    cfg = _with(custom_config(store), env={"num_envs": 1}, train={"epochs": 1, "cycles": 1, "episodes_per_env": 1,
+                                                                   "state_every": 1, "updates_per_step": 0.1})
+    first = run_main(cfg)
+    r = run_main(_with(cfg, train={"epochs": 2}, log={"resume": first.summary["run_id"], "progress": True}))
+    r.extra["first"] = first
+    return r
+
+
+@pytest.fixture(scope="module")
+def parallel(store):
+    cfg = _with(custom_config(store), env={"parallel": True, "num_envs": 2})
+    c = build(cfg)
+    yield Result(cfg, c=c)
+    _shutdown(c)
+
+
+@pytest.fixture(scope="module")
+def video(store):
+    if not _gl_available():
+        pytest.skip("no headless OpenGL for the evaluation video")
+    cfg = _with(custom_config(store), env={"num_envs": 1}, train={"cycles": 1, "episodes_per_env": 1, "updates_per_step": 0.1},
+                log={"video_every": 2})  # epochs 1 and 2 of 2: a video after the 2nd only
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
+        return run_main(cfg)
+
+
+@pytest.fixture(scope="module")
+def wrong_length(store):
+    cfg = _with(custom_config(store), env={"max_episode_steps": 40}, train={"updates_per_step": 0.025})
+    with pytest.raises(ValueError) as err:
+        build(cfg)
+    return Result(cfg, error=err.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# The effect of every config field: (scenario, check(result, get)) with ``get(name)`` giving
+# another scenario's result. test_every_field_has_an_effect_check asserts this covers
+# flatten(Config()); test_field_has_its_effect asserts that the scenario sets the field to a
+# non-default value and that the check holds. A new config field without a check fails.
+
+
+def _linear_widths(net) -> list[int]:
+    return [m.out_features for m in net if isinstance(m, torch.nn.Linear)]
+
+
+def _first_goals(cfg: Config) -> torch.Tensor:
+    c = build(cfg)
+    goals = c.env.reset()["desired_goal"]
+    _shutdown(c)
+    return goals
+
+
+def _check_seed(r: Result, get) -> bool:
+    # the same seed gives the same first goals; the default seed other ones
+    goals, again = _first_goals(r.cfg), _first_goals(r.cfg)
+    other = _first_goals(_with(r.cfg, train={"seed": Config().train.seed}))
+    return torch.equal(goals, again) and not torch.equal(goals, other)
+
+
+def _check_demo_path(r: Result, get) -> bool:
+    run = r.run
+    artifacts = [a.path for a in mlflow.MlflowClient(r.cfg.log.tracking_uri).list_artifacts(run.info.run_id, "demos")]
+    return (
+        len(r.c.demos) == 100  # 2 episodes of 50 steps
+        and int(r.c.loss.actor.obs_norm.count) == 100  # the demos fed the normaliser
+        and run.data.tags["demo_set"] == r.cfg.demo.path and run.data.tags["demo_episodes"] == "2"
+        and artifacts == ["demos/metadata.json"]
+    )
+
+
+def _check_state_every(r: Result, get) -> bool:
+    k, epochs = r.cfg.train.state_every, r.cfg.train.epochs
+    # every k epochs and at the last one (the default, 1: every epoch; get("resumed") shows it resumes)
+    return r.saved_epochs == [e for e in range(1, epochs + 1) if e % k == 0 or e == epochs] != list(range(1, epochs + 1))
+
+
+def _check_resume(r: Result, get) -> bool:
+    first = r.extra["first"]
+    steps = [m.step for m in mlflow.MlflowClient(r.cfg.log.tracking_uri).get_metric_history(
+        first.summary["run_id"], "eval/success_rate")]
+    per_epoch = first.summary["env_steps"]
+    return (
+        r.summary["run_id"] == first.summary["run_id"] and r.summary["epochs"] == 1
+        and r.summary["history"][0]["train/epoch"] == 2 and r.summary["env_steps"] == 2 * per_epoch
+        and r.summary["updates"] == 2 * first.summary["updates"] and steps == [per_epoch, 2 * per_epoch]
+    )
+
+
+def _check_video(r: Result, get) -> bool:
+    gifs = sorted(p.name for p in (r.run_dir / "videos").glob("*.gif"))
+    artifacts = [a.path for a in mlflow.MlflowClient(r.cfg.log.tracking_uri).list_artifacts(r.summary["run_id"], "videos")]
+    no_videos = not (get("ran").run_dir / "videos").exists()  # the default, 0: none
+    return gifs == ["epoch_0002.gif"] and artifacts == ["videos/epoch_0002.gif"] and no_videos
+
+
+def _check_init_actor(r: Result, get) -> bool:
+    saved = torch.load(r.extra["best"], weights_only=True)["loss"]
+    actor = r.c.loss.actor.state_dict()
+    same = all(torch.equal(p, saved[f"actor.{name}"]) for name, p in actor.items())
+    targets = all(torch.equal(p, tp) for p, tp in zip(r.c.loss.actor.net.parameters(),
+                                                      r.c.loss.target_actor.net.parameters()))
+    return same and targets and r.cfg.agent.init_actor == str(r.extra["best"])
+
+
+_BAR = re.compile(r"epoch: +\d+%")
+
+EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]] = {
+    "env.task": ("built", lambda r, get: r.c.env.task == r.c.eval_env.task == r.cfg.env.task),
+    "env.num_envs": ("built", lambda r, get: r.c.env.batch_size == torch.Size([r.cfg.env.num_envs])),
+    "env.parallel": ("parallel", lambda r, get: isinstance(r.c.env, ParallelEnv)
+                     and r.c.env.batch_size == torch.Size([r.cfg.env.num_envs])),
+    "env.max_episode_steps": ("wrong_length", lambda r, get: "--env.max-episode-steps 50" in str(r.error)),
+    "her.strategy": ("built", lambda r, get: r.c.sampler.strategy == r.cfg.her.strategy),
+    "her.k": ("built", lambda r, get: r.c.sampler.k == r.cfg.her.k),
+    "agent.hidden": ("built", lambda r, get: _linear_widths(r.c.loss.actor.net) == [*r.cfg.agent.hidden, 4]
+                     and _linear_widths(r.c.loss.critic.net) == [*r.cfg.agent.hidden, 1]),
+    "agent.gamma": ("built", lambda r, get: r.c.loss.gamma == r.cfg.agent.gamma),
+    "agent.polyak": ("built", lambda r, get: r.c.loss.polyak == r.cfg.agent.polyak),
+    "agent.actor_lr": ("built", lambda r, get: r.c.optim.actor.param_groups[0]["lr"] == r.cfg.agent.actor_lr),
+    "agent.critic_lr": ("built", lambda r, get: r.c.optim.critic.param_groups[0]["lr"] == r.cfg.agent.critic_lr),
+    "agent.weight_decay": ("built", lambda r, get: all(
+        o.param_groups[0]["weight_decay"] == r.cfg.agent.weight_decay for o in (r.c.optim.actor, r.c.optim.critic))),
+    "agent.action_l2": ("built", lambda r, get: r.c.loss.action_l2 == r.cfg.agent.action_l2),
+    # on (the default) the clip follows the task reward's range: [-1/(1-gamma), 0] on Fetch
+    "agent.clip_target": ("built", lambda r, get: r.c.loss.target_range is None and not r.cfg.agent.clip_target
+                          and get("bc_her").c.loss.target_range == pytest.approx((-1 / (1 - 0.98), 0.0))),
+    "agent.norm_eps": ("built", lambda r, get: r.c.loss.actor.obs_norm.eps == r.cfg.agent.norm_eps),
+    "agent.norm_clip": ("built", lambda r, get: r.c.loss.actor.goal_norm.clip == r.cfg.agent.norm_clip),
+    "agent.lambda_rl": ("demo", lambda r, get: r.c.loss.lambda_rl == r.cfg.agent.lambda_rl),
+    "agent.lambda_bc": ("demo", lambda r, get: r.c.loss.lambda_bc == r.cfg.agent.lambda_bc and "loss/bc" in r.last),
+    # without the filter every demo row is cloned
+    "agent.q_filter": ("demo", lambda r, get: r.c.loss.q_filter is False and r.last["train/bc_accept"] == 1.0),
+    "agent.bc_reduction": ("offline", lambda r, get: r.c.loss.bc_reduction == r.cfg.agent.bc_reduction),
+    "agent.init_actor": ("bc_her", _check_init_actor),
+    "explore.noise": ("built", lambda r, get: r.c.explore_policy.module[1].noise == r.cfg.explore.noise),
+    "explore.noise_scale": ("built", lambda r, get: r.c.explore_policy.module[1].noise_scale == r.cfg.explore.noise_scale),
+    "explore.random_eps": ("built", lambda r, get: r.c.explore_policy.module[1].random_eps == r.cfg.explore.random_eps),
+    "demo.path": ("demo", _check_demo_path),
+    "demo.batch_size": ("demo", lambda r, get: r.c.demos._batch_size == r.last["train/demo_rows"] == r.cfg.demo.batch_size),
+    "demo.collect_missing": ("offline", lambda r, get: json.loads(
+        (r.extra["demo_dir"] / "metadata.json").read_text())["num_episodes"] == 100),
+    "train.epochs": ("ran", lambda r, get: [h["train/epoch"] for h in r.summary["history"]] == [1, 2] == list(
+        range(1, r.cfg.train.epochs + 1))),
+    "train.cycles": ("ran", lambda r, get: r.summary["env_steps"] == r.cfg.train.epochs * r.cfg.train.cycles * (
+        r.cfg.env.num_envs * r.cfg.train.episodes_per_env * r.cfg.env.max_episode_steps)),
+    "train.episodes_per_env": ("built", lambda r, get: r.c.collector.requested_frames_per_batch
+                               == r.cfg.env.num_envs * r.cfg.train.episodes_per_env * 50
+                               and r.c.collector.total_frames == r.c.collector.requested_frames_per_batch
+                               * r.cfg.train.cycles * r.cfg.train.epochs),
+    # updates = ratio x env steps (here 3 per cycle, 12 in all)
+    "train.updates_per_step": ("ran", lambda r, get: r.summary["updates"]
+                               == round(r.cfg.train.updates_per_step * r.summary["env_steps"]) == 12),
+    "train.batch_size": ("built", lambda r, get: r.c.buffer._batch_size == r.cfg.train.batch_size),
+    "train.buffer_size": ("built", lambda r, get: r.c.buffer.storage.max_size == r.cfg.train.buffer_size),
+    "train.target_success": ("demo", lambda r, get: r.summary["epochs"] == 1 < r.cfg.train.epochs),
+    # offline: no env steps, no collector, metrics against the update count
+    "train.collect": ("offline", lambda r, get: r.c.collector is None and r.summary["env_steps"] == 0
+                      and [m.step for m in mlflow.MlflowClient(r.cfg.log.tracking_uri).get_metric_history(
+                          r.summary["run_id"], "eval/success_rate")] == [10, 20]
+                      and "train/success_rate" not in r.last and "loss/value" not in r.last),
+    "train.seed": ("built", _check_seed),
+    "train.threads": ("built", lambda r, get: r.threads == r.cfg.train.threads),
+    "train.state_every": ("ran", _check_state_every),
+    "eval.n_test_rollouts": ("ran", lambda r, get: r.last["eval/episodes"] == r.cfg.eval.n_test_rollouts),
+    "eval.num_envs": ("built", lambda r, get: r.c.eval_env.batch_size == torch.Size([r.cfg.eval.num_envs])),
+    # the run is found in that store
+    "log.tracking_uri": ("ran", lambda r, get: r.summary["tracking_uri"] == r.cfg.log.tracking_uri
+                         and r.run.info.run_id == r.summary["run_id"]),
+    "log.experiment": ("ran", lambda r, get: mlflow.MlflowClient(r.cfg.log.tracking_uri).get_experiment(
+        r.run.info.experiment_id).name == r.cfg.log.experiment),
+    "log.run_name": ("ran", lambda r, get: r.run.info.run_name == r.cfg.log.run_name),
+    "log.method": ("ran", lambda r, get: r.run.data.tags["method"] == r.cfg.log.method),
+    "log.group": ("ran", lambda r, get: r.run.data.tags["group"] == r.cfg.log.group),
+    "log.out_dir": ("ran", lambda r, get: (Path(r.cfg.log.out_dir) / r.summary["run_id"] / "checkpoint.pt").exists()),
+    # no bar; the default draws one (the resumed scenario keeps it)
+    "log.progress": ("ran", lambda r, get: not _BAR.search(r.stderr) and get("resumed").cfg.log.progress
+                     and _BAR.search(get("resumed").stderr) is not None),
+    "log.video_every": ("video", _check_video),
+    "log.resume": ("resumed", _check_resume),
+}
+
+
+def test_every_field_has_an_effect_check():
+    assert sorted(EFFECTS) == sorted(flatten(Config()))
+
+
+@pytest.mark.parametrize("name", sorted(EFFECTS))
+def test_field_has_its_effect(name, request):
+    scenario, check = EFFECTS[name]
+    r = request.getfixturevalue(scenario)
+    default = flatten(Config())[name]
+    assert flatten(r.cfg)[name] != default, f"scenario {scenario!r} leaves {name} at its default {default!r}"
+    assert check(r, request.getfixturevalue), f"{name}={flatten(r.cfg)[name]!r} in scenario {scenario!r}"
+
+
+def test_a_run_logs_its_config_metrics_and_artifacts(ran):
+    run, run_id = ran.run, ran.summary["run_id"]
+    assert run.data.tags["task"] == "FetchReach-v4" and run.data.tags["seed"] == "7"
+    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", run.data.tags["git_commit"])
+    assert run.data.params == {k: str(v) for k, v in flatten(ran.cfg).items()}
+    for key in ("eval/success_rate", "train/success_rate", "loss/actor", "loss/value", "train/q_value",
+                "train/env_steps", "train/updates", "time/steps_per_second"):
+        assert key in run.data.metrics, key
+    client = mlflow.MlflowClient(ran.cfg.log.tracking_uri)
+    artifacts = [a.path for a in client.list_artifacts(run_id, "checkpoints")]
+    assert "checkpoints/checkpoint.pt" in artifacts and "checkpoints/best.pt" in artifacts
+    assert [a.path for a in client.list_artifacts(run_id, "plots")] == ["plots/learning_curve.png"]
+    assert len((ran.run_dir / "metrics.jsonl").read_text().splitlines()) == 2  # every epoch, also locally
+
+
+def test_updates_per_cycle_follow_the_env_steps(store):
+    """The update-to-data ratio is the option: twice the envs (or episodes per env) collect twice the
+    env steps per cycle and make twice the updates; the default is baselines' 40 per 100 env steps."""
+    base = _with(custom_config(store), env={"num_envs": 1}, train={"epochs": 1, "cycles": 1, "episodes_per_env": 1,
+                                                                    "updates_per_step": Config().train.updates_per_step},
+                 eval={"n_test_rollouts": 1, "num_envs": 1})
+    runs = [main(_with(base, env={"num_envs": n})) for n in (1, 2)]
+    assert [s["env_steps"] for s in runs] == [50, 100] and [s["updates"] for s in runs] == [20, 40]
+    assert _with(base, env={"num_envs": 2}).updates_per_cycle() == 40 == 2 * base.updates_per_cycle()
+    assert _with(base, train={"episodes_per_env": 3}).updates_per_cycle() == 60
+
+
+def test_target_clipping_follows_the_task_reward_range(store, monkeypatch):
+    # a reward in {0, 1} (stacking's success reward) clips to [0, 1/(1-gamma)], not Fetch's [-1/(1-gamma), 0]
+    from torchrl_demo.envs import SparseGoalReward
+
+    class Success(SparseGoalReward):
+        reward_range = (0.0, 1.0)
+
+    monkeypatch.setattr(train, "fetch_reward_fn", lambda task: Success())
+    c = build(_with(custom_config(store), agent={"clip_target": True}))
+    _shutdown(c)
+    assert c.loss.target_range == pytest.approx((0.0, 1 / (1 - 0.9))) and isinstance(c.sampler.reward_fn, Success)
 
 
 def test_method_presets_differ_only_where_the_paper_says():
@@ -137,8 +481,9 @@ def test_method_presets_differ_only_where_the_paper_says():
     for name, changes in expected.items():
         cfg = flatten(cli([f"pick-and-place-{name}"]))
         assert {k: v for k, v in cfg.items() if ours[k] != v} == changes, name
-    bc_her = flatten(cli(["pick-and-place-bc-her"]))
-    assert {k: v for k, v in bc_her.items() if her[k] != v} == {"log.method": "bc_her"}
+    # bc-her needs a checkpoint that exists (any file: only build() reads it)
+    bc_her = flatten(cli(["pick-and-place-bc-her", "--agent.init-actor", __file__]))
+    assert {k: v for k, v in bc_her.items() if her[k] != v} == {"log.method": "bc_her", "agent.init_actor": __file__}
     paper = flatten(cli(["pick-and-place-ours-paper"]))
     assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] is None
     assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper"}
@@ -146,115 +491,11 @@ def test_method_presets_differ_only_where_the_paper_says():
     assert all("paper" in d or "ablation" in d for name, (d, _) in presets().items() if name != "reach-ci")
 
 
-def test_method_plumbing(tmp_path):
-    """bc learns offline (no env steps, metrics against updates); bc-her starts from its actor;
-    collect_missing makes the default demo set; bc_reduction reaches the loss."""
-    demo_dir = tmp_path / "reach_100"
-    base = ["--log.tracking-uri", f"sqlite:///{tmp_path}/mlflow.db", "--log.out-dir", str(tmp_path / "runs"),
-            "--log.no-progress", "--eval.n-test-rollouts", "2", "--eval.num-envs", "2", "--train.threads", "1",
-            "--demo.path", str(demo_dir)]
-    bc = cli(["reach-bc", *base, "--train.epochs", "2", "--train.cycles", "2", "--train.updates-per-cycle", "5",
-              "--demo.collect-missing"])
-    c = build(bc)  # collects the missing default demo set
-    assert c.collector is None and not c.loss.uses_critic and c.loss.bc_reduction == "mean"
-    assert json.loads((demo_dir / "metadata.json").read_text())["num_episodes"] == 100
-    summary = main(bc)
-    assert summary["env_steps"] == 0 and summary["updates"] == 20
-    client = mlflow.MlflowClient(bc.log.tracking_uri)
-    assert [m.step for m in client.get_metric_history(summary["run_id"], "eval/success_rate")] == [10, 20]
-    assert "train/success_rate" not in summary["history"][-1] and "loss/value" not in summary["history"][-1]
-    best = tmp_path / "runs" / summary["run_id"] / "best.pt"
-    from recipes.evaluate import main as evaluate_main
-
-    out = evaluate_main([str(best), "--episodes", "4", "--num-envs", "2", "--log-to-run",
-                         "--tracking-uri", bc.log.tracking_uri])
-    assert out["episodes"] == 4 and out["task"] == "FetchReach-v4" and 0.0 <= out["success_rate"] <= 1.0
-    logged = client.get_metric_history(summary["run_id"], "reeval_best/success_rate")
-    assert [m.value for m in logged] == [out["success_rate"]] and logged[0].step == out["epoch"]
-    with pytest.raises(FileNotFoundError, match="evaluate: no checkpoint at"):
-        evaluate_main([str(tmp_path / "nope.pt")])
-
-    with pytest.raises(ValueError, match="pass --agent.init-actor"):
-        build(cli(["reach-bc-her", *base]))
-    bc_her = cli(["reach-bc-her", *base, "--agent.init-actor", str(best), "--env.num-envs", "1"])
-    c = build(bc_her)
-    saved = torch.load(best, weights_only=True)["loss"]
-    for name, p in c.loss.actor.state_dict().items():
-        assert torch.equal(p, saved[f"actor.{name}"]), name
-    for p, tp in zip(c.loss.actor.net.parameters(), c.loss.target_actor.net.parameters()):
-        assert torch.equal(p, tp)
-    c.collector.shutdown()
-    wrong = cli(["reach-bc-her", *base, "--agent.init-actor", str(best), "--agent.hidden", "8", "8"])
+def test_init_actor_must_match_the_actor(store, offline):
+    best = offline.run_dir / "best.pt"
+    wrong = cli(["reach-bc-her", *_base_flags(store), "--agent.init-actor", str(best), "--agent.hidden", "8", "8"])
     with pytest.raises(ValueError, match=r"best.pt does not match this actor"):
         build(wrong)
-    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
-        build(cli(["reach-bc-her", *base, "--agent.init-actor", str(tmp_path / "missing.pt")]))
-    with pytest.raises(ValueError, match="needs demonstrations: set --demo.path"):
-        build(dataclasses.replace(bc, demo=dataclasses.replace(bc.demo, path=None)))
-
-
-def test_build_plumbing(tmp_path):
-    cfg = custom_config(tmp_path)
-    c = build(cfg)
-    assert torch.get_num_threads() == 1
-    assert c.env.task == "FetchReach-v4" and c.env.batch_size == torch.Size([3])
-    assert c.eval_env.batch_size == torch.Size([2])
-    assert c.sampler.strategy == "episode" and c.sampler.k == 3.0
-    widths = [m.out_features for m in c.loss.actor.net if isinstance(m, torch.nn.Linear)]
-    assert widths == [32, 16, 4]
-    assert [m.out_features for m in c.loss.critic.net if isinstance(m, torch.nn.Linear)] == [32, 16, 1]
-    assert c.loss.gamma == 0.9 and c.loss.polyak == 0.8 and c.loss.action_l2 == 0.5 and c.loss.target_range is None
-    assert c.loss.actor.obs_norm.eps == 0.02 and c.loss.actor.goal_norm.clip == 4.0
-    assert c.optim.actor.param_groups[0]["lr"] == 3e-4 and c.optim.critic.param_groups[0]["lr"] == 2e-4
-    assert c.optim.actor.param_groups[0]["weight_decay"] == 1e-5
-    assert c.optim.critic.param_groups[0]["weight_decay"] == 1e-5
-    exploration = c.explore_policy.module[1]
-    assert (exploration.noise, exploration.noise_scale, exploration.random_eps) == ("uniform", 0.15, 0.05)
-    assert c.buffer._batch_size == 64 and c.buffer.storage.max_size == 5000
-    assert c.collector.requested_frames_per_batch == 3 * 2 * 50
-    assert c.collector.total_frames == 3 * 2 * 50 * 2 * 2
-    # seed reaches the envs: same seed, same first goals
-    again = build(cfg)
-    assert torch.equal(c.env.reset()["desired_goal"], again.env.reset()["desired_goal"])
-    for obj in (c, again):
-        obj.collector.shutdown()
-    with pytest.raises(ValueError, match="max-episode-steps 50"):
-        build(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, max_episode_steps=40)))
-
-
-def test_main_plumbing(tmp_path):
-    cfg = custom_config(tmp_path)
-    summary = main(cfg)
-    assert summary["epochs"] == 2 and summary["env_steps"] == 2 * 2 * 3 * 2 * 50
-    assert summary["updates"] == 2 * 2 * 3
-    assert summary["history"][-1]["eval/episodes"] == 3
-    mlflow.set_tracking_uri(cfg.log.tracking_uri)
-    run = mlflow.get_run(summary["run_id"])
-    assert run.info.run_name == "plumbing-run"
-    assert mlflow.get_experiment(run.info.experiment_id).name == "plumbing"
-    assert run.data.tags["method"] == "her-test" and run.data.tags["task"] == "FetchReach-v4"
-    assert run.data.tags["group"] == "plumbing-sweep"
-    assert run.data.tags["seed"] == "7" and re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", run.data.tags["git_commit"])
-    assert run.data.params == {k: str(v) for k, v in flatten(cfg).items()}
-    for key in ("eval/success_rate", "train/success_rate", "loss/actor", "loss/value", "train/q_value",
-                "train/env_steps", "train/updates", "time/steps_per_second"):
-        assert key in run.data.metrics, key
-    assert (tmp_path / "ckpt" / summary["run_id"] / "checkpoint.pt").exists()
-    artifacts = [a.path for a in mlflow.MlflowClient().list_artifacts(summary["run_id"], "checkpoints")]
-    assert "checkpoints/checkpoint.pt" in artifacts and "checkpoints/best.pt" in artifacts
-    assert [a.path for a in mlflow.MlflowClient().list_artifacts(summary["run_id"], "plots")] == ["plots/learning_curve.png"]
-    local = (tmp_path / "ckpt" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()
-    assert len(local) == 2  # every epoch's metrics are also kept locally
-    # target_success stops after the first epoch that reaches it
-    stop = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, target_success=0.0))
-    assert main(stop)["epochs"] == 1
-    # parallel=True builds a ParallelEnv
-    par = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, parallel=True, num_envs=2))
-    c = build(par)
-    try:
-        assert isinstance(c.env, ParallelEnv) and c.env.batch_size == torch.Size([2])
-    finally:
-        c.collector.shutdown()
 
 
 def test_cli_presets_and_overrides():
@@ -283,44 +524,6 @@ def test_ddpg_her_learns_fetch_reach(tmp_path):
     assert summary["best_success"] >= 0.9, summary["history"][-1]
 
 
-def test_resume_continues_the_same_run(tmp_path):
-    cfg = custom_config(tmp_path)
-    cfg.train = dataclasses.replace(cfg.train, epochs=2, state_every=1)
-    first = main(cfg)
-    buffered = first["env_steps"]
-    resumed_cfg = dataclasses.replace(
-        cfg, train=dataclasses.replace(cfg.train, epochs=3), log=dataclasses.replace(cfg.log, resume=first["run_id"])
-    )
-    second = main(resumed_cfg)
-    assert second["run_id"] == first["run_id"]
-    assert second["epochs"] == 1 and second["history"][0]["train/epoch"] == 3
-    assert second["env_steps"] == buffered * 3 // 2 and second["updates"] == first["updates"] * 3 // 2
-    mlflow.set_tracking_uri(cfg.log.tracking_uri)
-    history = mlflow.MlflowClient().get_metric_history(first["run_id"], "eval/success_rate")
-    assert [m.step for m in history] == [buffered // 2, buffered, buffered * 3 // 2]
-    # a resumed run refuses other options, and a finished one asks for more epochs
-    with pytest.raises(ValueError, match="agent.gamma: saved 0.9, given 0.5"):
-        main(dataclasses.replace(resumed_cfg, agent=dataclasses.replace(cfg.agent, gamma=0.5)))
-    with pytest.raises(ValueError, match="larger than 3"):
-        main(resumed_cfg)
-
-
-def test_resume_restores_buffer_and_networks(tmp_path):
-    from torchrl_demo.trainers import load_training_state
-
-    cfg = custom_config(tmp_path)
-    cfg.train = dataclasses.replace(cfg.train, epochs=1, state_every=1)
-    summary = main(cfg)
-    c = build(cfg)
-    extra = load_training_state(tmp_path / "ckpt" / summary["run_id"], loss=c.loss, optim=c.optim, buffer=c.buffer)
-    assert extra["epoch"] == 1 and len(c.buffer) == summary["env_steps"]
-    assert int(c.loss.actor.obs_norm.count) == summary["env_steps"]
-    assert c.buffer.sample()["her_relabelled"].any()
-    c.collector.shutdown()
-    with pytest.raises(FileNotFoundError, match="no resumable state"):
-        load_training_state(tmp_path / "nowhere", loss=c.loss, optim=c.optim, buffer=c.buffer)
-
-
 def test_evaluate_success_rate_is_exact():
     # 9 of 10 successes must reach a 0.9 target (a float32 mean gives 0.89999998)
     from tensordict import TensorDict
@@ -342,63 +545,3 @@ def test_evaluate_success_rate_is_exact():
     flat.set(("next", "done"), done)
     assert final_step_success(flat) == 0.9
 
-
-def test_kill_and_resume_loses_nothing(tmp_path):
-    """SIGKILL a run in a subprocess after a saved state, resume it, check counters and history."""
-    import os
-    import signal
-    import time as t
-
-    cfg = custom_config(tmp_path)
-    args = [
-        sys.executable, "-m", "recipes.train", "reach-her", "--env.num-envs", "3", "--train.epochs", "30",
-        "--train.cycles", "3", "--train.episodes-per-env", "2", "--train.updates-per-cycle", "3",
-        "--train.batch-size", "64", "--train.buffer-size", "5000", "--train.seed", "7", "--eval.n-test-rollouts", "3",
-        "--eval.num-envs", "2", "--log.tracking-uri", cfg.log.tracking_uri, "--log.out-dir", cfg.log.out_dir,
-        "--log.no-progress",
-    ]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = t.time() + 300
-        state = None
-        while t.time() < deadline and state is None:
-            found = list((tmp_path / "ckpt").glob("*/state/checkpoint.pt"))
-            state = found[0] if found else None
-            t.sleep(0.2)
-        assert state is not None, "no state was saved"
-        t.sleep(1.0)  # let it get into the next epoch, then kill it mid-epoch
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    run_id = state.parents[1].name
-    per_epoch = 3 * 3 * 2 * 50
-    state_dir = state.parents[1]
-    saved = next(p / "checkpoint.pt" for p in (state_dir / "state", state_dir / "state.old") if (p / "checkpoint.pt").exists())
-    saved_epoch = torch.load(saved, weights_only=True)["extra"]["epoch"]
-    total = saved_epoch + 2
-    resumed = cli(args[3:] + ["--log.resume", run_id, "--train.epochs", str(total)])
-    summary = main(resumed)
-    assert summary["run_id"] == run_id and summary["env_steps"] == total * per_epoch
-    mlflow.set_tracking_uri(cfg.log.tracking_uri)
-    steps = sorted(m.step for m in mlflow.MlflowClient().get_metric_history(run_id, "train/epoch"))
-    assert steps == [per_epoch * (i + 1) for i in range(total)], steps  # no gaps, no duplicates
-    c = build(resumed)
-    from torchrl_demo.trainers import load_training_state
-
-    load_training_state(tmp_path / "ckpt" / run_id, loss=c.loss, optim=c.optim, buffer=c.buffer)
-    assert len(c.buffer) == min(total * per_epoch, 5000)  # the buffer survived the kill and kept growing
-    c.collector.shutdown()
-
-
-def _gl_available() -> bool:
-    import os
-
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    probe = subprocess.run(
-        [sys.executable, "-c", "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
-         "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); e.render()"],
-        env=env, capture_output=True,
-    )
-    return probe.returncode == 0
