@@ -65,7 +65,8 @@ def main(argv=None) -> None:
             if args.torchrl:
                 rl[t].append(_torchrl_steps_per_s(rl_envs[t], args.steps))
     ref = float(np.median(raw[tasks[0]]))
-    print(f"{'task':22s} {'gym steps/s':>12s} {'vs PickAndPlace':>16s}" + (f" {'make_fetch_env':>15s}" if args.torchrl else ""))
+    header = f"{'task':22s} {'gym steps/s':>12s} {'vs PickAndPlace':>16s}"
+    print(header + (f" {'make_fetch_env':>15s}" if args.torchrl else ""))
     for t in tasks:
         med = float(np.median(raw[t]))
         line = f"{t:22s} {med:12.0f} {med / ref:16.2f}"

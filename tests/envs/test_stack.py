@@ -158,7 +158,8 @@ def test_blocks_have_the_pick_and_place_object_physics():
         np.testing.assert_array_equal(b.mass, obj_body.mass)
         np.testing.assert_allclose(b.inertia, obj_body.inertia, rtol=1e-12)
         np.testing.assert_array_equal(j.type, obj_joint.type)
-        np.testing.assert_array_equal(m.dof_damping[j.dofadr[0] : j.dofadr[0] + 6], ref.dof_damping[obj_joint.dofadr[0]:][:6])
+        dof, ref_dof = j.dofadr[0], obj_joint.dofadr[0]
+        np.testing.assert_array_equal(m.dof_damping[dof : dof + 6], ref.dof_damping[ref_dof : ref_dof + 6])
         np.testing.assert_allclose(g.size, 0.025)  # a 5 cm cube
     # the goal markers are sites (they never collide): one per block, in the block's colour
     for k, x in enumerate("ABCDEF"):
@@ -382,7 +383,8 @@ def test_step_reward_and_success_in_an_episode():
     for _ in range(20):
         obs, r, _, _, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
         d = np.linalg.norm((obs["achieved_goal"] - obs["desired_goal"]).reshape(2, 3), axis=-1)
-        assert r == (d < 0.05).sum() - 1 == fn(torch.as_tensor(obs["achieved_goal"]), torch.as_tensor(obs["desired_goal"]))
+        ag, g = torch.as_tensor(obs["achieved_goal"]), torch.as_tensor(obs["desired_goal"])
+        assert r == (d < 0.05).sum() - 1 == fn(ag, g)
         assert info["is_success"] == float((d < 0.05).all())
 
 
@@ -424,7 +426,8 @@ def test_corrupt_states_are_rejected_before_mujoco():
         set_sim_state(u, bad_nan, goal)
     with pytest.raises(ValueError, match="state has non-finite entries"):
         set_sim_state(u, bad_inf, goal)
-    with pytest.raises(ValueError, match=rf"state must have shape \({state.size},\) for this model, got \({state.size - 1},\)"):
+    shapes = rf"state must have shape \({state.size},\) for this model, got \({state.size - 1},\)"
+    with pytest.raises(ValueError, match=shapes):
         set_sim_state(u, state[:-1], goal)
     with pytest.raises(ValueError, match=r"goal must have shape \(9,\), got \(6,\)"):
         set_sim_state(u, state, goal[:6])
@@ -544,8 +547,13 @@ def test_unregistered_stack_task_says_import_envs(monkeypatch):
     from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
 
     monkeypatch.delitem(gym.registry, "FetchStack2-v0")  # as in a process that never imported envs
-    for make in (lambda: make_fetch_env("FetchStack2-v0"), lambda: FetchEnv("FetchStack2-v0"),
-                 lambda: fetch_reward_fn("FetchStack2-v0"), lambda: make_fetch_env("FetchStack2-v0", parallel=True)):  # fmt: skip
+    makers = [
+        lambda: make_fetch_env("FetchStack2-v0"),
+        lambda: make_fetch_env("FetchStack2-v0", parallel=True),
+        lambda: FetchEnv("FetchStack2-v0"),
+        lambda: fetch_reward_fn("FetchStack2-v0"),
+    ]
+    for make in makers:
         with pytest.raises(RuntimeError, match=r"FetchStack2-v0 is not registered .* `import envs` first"):
             make()
     with pytest.raises(ValueError, match="FetchStack7-v0"):
