@@ -38,6 +38,9 @@ from torchrl_demo.envs.fetch import register_fetch_envs
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
 from torchrl_demo.trainers import (
+    SeedTree,
+    find_training_state,
+    read_checkpoint,
     DDPGOptimizers,
     evaluate,
     final_step_success,
@@ -77,18 +80,27 @@ def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float):
     )
 
 
-def build(cfg: Config) -> Components:
-    """Every object of the run, configured from ``cfg`` (tests check each field reaches its object)."""
+def build(cfg: Config, segment: int = 0) -> Components:
+    """Every object of the run, configured from ``cfg`` (tests check each field reaches its object).
+
+    Every random stream (training and evaluation envs, exploration, replay sampling, network
+    initialisation) comes from ``SeedTree(cfg.train.seed)`` for this ``segment``: 0 for a fresh
+    run, the epoch a ``--log.resume`` continues from (docs/guide.md, "Seeds").
+    """
     cfg.validate()  # every value, the demo set and the checkpoints to start from, before anything is built
     _check_episode_length(cfg)
     # validate() allows a missing demo.path only for the task's default set with demo.collect_missing
     if cfg.demo.path is not None and cfg.demo.collect_missing and not Path(cfg.demo.path).exists():
         _collect_default_demos(cfg.env.task, cfg.demo.path)
-    torch.manual_seed(cfg.train.seed)
+    seeds = SeedTree(cfg.train.seed)
+    torch.manual_seed(seeds.int_seed("init", segment))
     if cfg.train.threads is not None:
         torch.set_num_threads(cfg.train.threads)
-    env = make_fetch_env(cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel, seed=cfg.train.seed)
-    eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=cfg.train.seed + 100_000)
+    env = make_fetch_env(
+        cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
+        seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment),
+    )
+    eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=seeds.env_seeds("eval_env", cfg.eval.num_envs, segment))
     policy, actor, critic = make_networks(
         env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip
     )
@@ -99,6 +111,7 @@ def build(cfg: Config) -> Components:
         noise=cfg.explore.noise,
         noise_scale=cfg.explore.noise_scale,
         random_eps=cfg.explore.random_eps,
+        generator=seeds.generator("explore", segment),
     )
     explore_policy = TensorDictSequential(policy, exploration)
     reward_fn = fetch_reward_fn(cfg.env.task)
@@ -120,7 +133,8 @@ def build(cfg: Config) -> Components:
     )
     sampler = HERSampler(reward_fn, strategy=cfg.her.strategy, k=cfg.her.k)
     buffer = TensorDictReplayBuffer(
-        storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size
+        storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size,
+        generator=seeds.generator("replay", segment),
     )
     frames = cfg.env_steps_per_cycle()
     collector = None
@@ -136,7 +150,8 @@ def build(cfg: Config) -> Components:
     if cfg.demo.path is not None:
         episodes, demo_metadata = load_demo_set(cfg.demo.path, task=cfg.env.task, env=env)
         demos = make_demo_buffer(
-            episodes, sampler.reward_fn, batch_size=cfg.demo.batch_size, strategy=cfg.her.strategy, k=cfg.her.k
+            episodes, sampler.reward_fn, batch_size=cfg.demo.batch_size, strategy=cfg.her.strategy, k=cfg.her.k,
+            generator=seeds.generator("demo_replay", segment),
         )
         # demos feed the normaliser too, as in baselines
         update_normalizers(actor, demos.sampler, episodes.reshape(-1))
@@ -159,6 +174,12 @@ def _step(cfg: Config, env_steps: int, updates: int) -> int:
 
 def _extra(cfg: Config, epoch: int, env_steps: int, updates: int, best: float) -> dict:
     return {"epoch": epoch + 1, "env_steps": env_steps, "updates": updates, "best": best, "config": flatten(cfg)}
+
+
+def _saved_epoch(cfg: Config) -> int:
+    """The epoch the state of ``--log.resume`` was saved at (read before anything is built)."""
+    state = find_training_state(Path(cfg.log.out_dir) / cfg.log.resume, with_buffer=cfg.train.collect)
+    return int(read_checkpoint(state / "checkpoint.pt")["extra"]["epoch"])
 
 
 def _check_resumable(saved: dict, given: dict) -> None:
@@ -184,7 +205,10 @@ def _check_episode_length(cfg: Config) -> None:
 def main(cfg: Config) -> dict:
     """Trains, logs to MLflow, and returns a summary (final/best success, env steps, run id)."""
     cfg.validate()  # before anything is read or built (build validates again, for direct callers)
-    c = build(cfg)
+    # a resumed run is a new segment of the seed tree: fresh training episodes, never a replay of
+    # its first epochs' tasks nor of any evaluation stream
+    segment = _saved_epoch(cfg) if cfg.log.resume else 0
+    c = build(cfg, segment=segment)
     uri = cfg.log.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
     T = cfg.env.max_episode_steps
     n_updates = cfg.updates_per_cycle()  # train.updates_per_step x the env steps of a cycle
@@ -204,9 +228,6 @@ def main(cfg: Config) -> dict:
                 f"--log.resume {cfg.log.resume}: the run already did {start_epoch} epochs; pass --train.epochs "
                 f"larger than {start_epoch} to continue it."
             )
-        if c.collector is not None:  # fresh episodes, not a replay of the first epoch's goals
-            c.env.set_seed(cfg.train.seed + 1000 * start_epoch)
-            c.collector.reset()
     tracker = Tracker(  # a TorchRL Logger: the run directory first, then MLflow (recipes/tracking.py)
         cfg.log.experiment or cfg.env.task,
         uri,
