@@ -17,7 +17,7 @@ class EnvConfig:
     num_envs: int = 2
     """Training envs stepped together; episodes per cycle = num_envs * episodes_per_env (baselines' rollout_batch_size=2)."""
     parallel: bool = False
-    """Step the training envs in worker processes (ParallelEnv) instead of in this process (SerialEnv)."""
+    """Step the training envs in worker processes (ParallelEnv) instead of as one batched FetchEnv in this process."""
     max_episode_steps: int = 50
     """Episode length T; must equal the task's time limit (50 on Fetch), checked at start."""
 
