@@ -54,14 +54,17 @@ def check_restored(env, transform, demos, out):
     """Every demo start of the latest reset equals the recorded state; its goal is the demo's final
     achieved goal."""
     assert transform.last
+    T = demos.shape[1]
     for copy, ep, t in transform.last:
+        # state t < T is the one before step t; t == T the final one
+        rec = demos[ep, t] if t < T else demos[ep, T - 1]["next"]
         # the simulator state exactly (mj_setState); the observation within one MuJoCo substep of motion:
         # Fetch reads site positions that mj_step computed before its last substep (sim_state.py;
         # seen up to 3.3 mm for a falling block), set_sim_state computes them for the state itself
-        assert np.array_equal(get_sim_state(env.gym_envs[copy]), demos["sim_state"][ep, t].numpy())
+        assert np.array_equal(get_sim_state(env.gym_envs[copy]), rec["sim_state"].numpy())
         row = out[copy] if out.batch_size else out
-        torch.testing.assert_close(row["observation"], demos["observation"][ep, t], atol=TOL, rtol=0)
-        torch.testing.assert_close(row["achieved_goal"], demos["achieved_goal"][ep, t], atol=TOL, rtol=0)
+        torch.testing.assert_close(row["observation"], rec["observation"], atol=TOL, rtol=0)
+        torch.testing.assert_close(row["achieved_goal"], rec["achieved_goal"], atol=TOL, rtol=0)
         assert torch.equal(row["desired_goal"], demos["next", "achieved_goal"][ep, -1])
 
 
@@ -69,11 +72,14 @@ def test_restores_recorded_states_with_the_final_goal(pick_demos):
     path, demos = pick_demos
     t = DemoStateReset.from_demo_set(path, p=1.0, seed=0)
     env = TransformedEnv(FetchEnv(TASK, num_envs=3, seeds=[1, 2, 3]), t)
-    for _ in range(3):
+    steps = set()
+    for _ in range(100):
         out = env.reset()
         assert len(t.last) == 3
         check_restored(env.base_env, t, demos, out)
-    assert t.resets == t.demo_resets == 9
+        steps |= {step for _, _, step in t.last}
+    assert t.resets == t.demo_resets == 300
+    assert steps == set(range(51))  # uniform over the 51 states, the final one included (300 draws)
 
 
 def test_fraction_is_p_and_p0_changes_nothing(pick_demos):
@@ -106,7 +112,7 @@ def test_inside_a_collector_with_automatic_resets(pick_demos):
     g = torch.Generator().manual_seed(0)
     policy = lambda td: td.set("action", torch.rand(td.batch_size + (4,), generator=g) * 2 - 1)  # noqa: E731
     collector = Collector(env, policy, frames_per_batch=200, total_frames=400)
-    recorded = demos["observation"].reshape(-1, demos["observation"].shape[-1])
+    recorded = torch.cat([demos["observation"], demos["next", "observation"][:, -1:]], 1).flatten(0, 1)
     batches = list(collector)
     collector.shutdown()
     for batch in batches:
@@ -127,7 +133,7 @@ def test_worker_processes(pick_demos):
     env = make_fetch_env(TASK, num_envs=2, parallel=True, seed=[1, 2], demo_reset=t)
     try:
         out = env.reset()
-        recorded = demos["observation"].reshape(-1, demos["observation"].shape[-1])
+        recorded = torch.cat([demos["observation"], demos["next", "observation"][:, -1:]], 1).flatten(0, 1)
         dist = (out["observation"][:, None] - recorded[None]).abs().amax(-1).amin(-1)
         assert (dist < TOL).all(), dist
         finals = demos["next", "achieved_goal"][:, -1]

@@ -1,10 +1,12 @@
 """Resets to demonstration states (Nair et al. 2018, "Resets to demonstration states").
 
-"For a fraction of the training episodes, we reset to a state drawn from a demonstration ... we
-set the goal to the final achieved goal of the demonstration": with probability ``p`` an
-episode starts from the simulator state of a step drawn uniformly from a demonstration episode
-drawn uniformly from a demo set, with that demonstration's final achieved goal as its desired
-goal; otherwise it starts from the env's own reset.
+"We first sample a demonstration D = (x_0, u_0, x_1, u_1, ... x_N, u_N) from the set of
+demonstrations. We then uniformly sample a state x_i from D. As in HER, we use the final state
+achieved in the demonstration as the goal": with probability ``p`` (the paper resets "some
+training episodes" and does not say how many) an episode starts from the simulator state of one
+of the ``T + 1`` recorded states (before each of the ``T`` steps, and the final one) of a
+demonstration drawn uniformly from a demo set, with that demonstration's final achieved goal as
+its desired goal; otherwise it starts from the env's own reset.
 
 :class:`DemoStateReset` is a TorchRL :class:`~torchrl.envs.transforms.Transform` on a
 :class:`~torchrl_demo.envs.FetchEnv` (any Fetch or stacking task, batched in-process): the
@@ -34,8 +36,9 @@ class DemoStateReset(Transform):
     """With probability ``p``, a reset copy starts from a demonstration state.
 
     Args:
-        states: float64 ``[num_episodes, T, state_size]``, the recorded simulator state before each
-            step (a demo set's ``sim_state``).
+        states: float64 ``[num_episodes, S, state_size]``, the recorded simulator states to start
+            from (:meth:`from_demo_set`: a demo set's ``sim_state`` before each step and the final
+            ``("next", "sim_state")``, ``S = T + 1``).
         final_goals: ``[num_episodes, goal_dim]``, each demonstration's final achieved goal (the
             desired goal of an episode started from one of its states).
 
@@ -87,8 +90,8 @@ class DemoStateReset(Transform):
                 f"{Path(path) / 'metadata.json'}: this demo set has no simulator states (has_sim_state is false); "
                 "resets to demonstration states need a set recorded by demos.collect."
             )
-        return cls(episodes.get("sim_state"), episodes.get(("next", "achieved_goal"))[:, -1], p=p,
-                   task=metadata["task"], seed=seed)
+        states = torch.cat([episodes.get("sim_state"), episodes.get(("next", "sim_state"))[:, -1:]], 1)
+        return cls(states, episodes.get(("next", "achieved_goal"))[:, -1], p=p, task=metadata["task"], seed=seed)
 
     def for_worker(self, worker: int) -> "DemoStateReset":
         """A copy with the same demonstrations and its own random stream (one per worker process)."""
