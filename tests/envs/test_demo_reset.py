@@ -14,7 +14,7 @@ from torchrl_demo.envs.sim_state import get_sim_state
 
 pytestmark = pytest.mark.mujoco
 TASK = "FetchPickAndPlace-v4"
-TOL = 5e-3  # observation after a restore vs the recorded one (see check_restored)
+TOL = 1e-2  # observation after a restore vs the recorded one (see check_restored)
 
 
 class RandomActor:
@@ -51,21 +51,30 @@ def pick_demos(tmp_path_factory):
 
 
 def check_restored(env, transform, demos, out):
-    """Every demo start of the latest reset equals the recorded state; its goal is the demo's final
-    achieved goal."""
+    """Every demo start of the latest reset is the recorded simulator state exactly, its goal the
+    demo's final achieved goal, and its observation the one the env computes for that state."""
+    import gymnasium as gym
+
+    from torchrl_demo.envs.sim_state import set_sim_state
+
     assert transform.last
     T = demos.shape[1]
+    fresh = gym.make(env.gym_envs[0].spec)
+    fresh.reset(seed=0)
     for copy, ep, t in transform.last:
         # state t < T is the one before step t; t == T the final one
         rec = demos[ep, t] if t < T else demos[ep, T - 1]["next"]
-        # the simulator state exactly (mj_setState); the observation within one MuJoCo substep of motion:
-        # Fetch reads site positions that mj_step computed before its last substep (sim_state.py;
-        # seen up to 3.3 mm for a falling block), set_sim_state computes them for the state itself
         assert np.array_equal(get_sim_state(env.gym_envs[copy]), rec["sim_state"].numpy())
         row = out[copy] if out.batch_size else out
+        final = demos["next", "achieved_goal"][ep, -1]
+        assert torch.equal(row["desired_goal"], final)
+        expected = set_sim_state(fresh, rec["sim_state"].numpy(), final.double().numpy())
+        for key in ("observation", "achieved_goal"):
+            assert torch.equal(row[key], torch.as_tensor(expected[key], dtype=torch.float32)), key
+        # and close to the recorded one: Fetch reads site positions that mj_step computed before its
+        # last substep (sim_state.py), so they lag by one substep of motion (seen: up to 5 mm)
         torch.testing.assert_close(row["observation"], rec["observation"], atol=TOL, rtol=0)
-        torch.testing.assert_close(row["achieved_goal"], rec["achieved_goal"], atol=TOL, rtol=0)
-        assert torch.equal(row["desired_goal"], demos["next", "achieved_goal"][ep, -1])
+    fresh.close()
 
 
 def test_restores_recorded_states_with_the_final_goal(pick_demos):
