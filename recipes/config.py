@@ -281,7 +281,7 @@ def _type_problem(value, annotation) -> str | None:
     if origin is tuple:
         if not isinstance(value, tuple):
             return "must be a sequence of integers"
-        return next((_type_problem(v, args[0]) for v in value if _type_problem(v, args[0])), None)
+        return next(filter(None, (_type_problem(v, args[0]) for v in value)), None)
     checks = {
         bool: (lambda v: isinstance(v, bool), "must be true or false"),
         int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "must be an integer"),

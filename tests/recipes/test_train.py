@@ -298,9 +298,10 @@ def _check_demo_path(r: Result, get) -> bool:
 
 
 def _check_state_every(r: Result, get) -> bool:
+    # every k epochs and at the last one; the default, 1, writes one after every epoch
     k, epochs = r.cfg.train.state_every, r.cfg.train.epochs
-    # every k epochs and at the last one (the default, 1: every epoch; get("resumed") shows it resumes)
-    return r.saved_epochs == [e for e in range(1, epochs + 1) if e % k == 0 or e == epochs] != list(range(1, epochs + 1))
+    expected = [e for e in range(1, epochs + 1) if e % k == 0 or e == epochs]
+    return r.saved_epochs == expected and expected != list(range(1, epochs + 1))
 
 
 def _check_resume(r: Result, get) -> bool:
@@ -358,7 +359,8 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
     "agent.lambda_rl": ("demo", lambda r, get: r.c.loss.lambda_rl == r.cfg.agent.lambda_rl),
     "agent.lambda_bc": ("demo", lambda r, get: r.c.loss.lambda_bc == r.cfg.agent.lambda_bc and "loss/bc" in r.last),
     # without the filter every demo row is cloned
-    "agent.q_filter": ("demo", lambda r, get: r.c.loss.q_filter is False and r.last["train/bc_accept"] == 1.0),
+    "agent.q_filter": ("demo", lambda r, get: r.c.loss.q_filter == r.cfg.agent.q_filter
+                       and r.last["train/bc_accept"] == 1.0),
     "agent.bc_reduction": ("offline", lambda r, get: r.c.loss.bc_reduction == r.cfg.agent.bc_reduction),
     "agent.init_actor": ("bc_her", _check_init_actor),
     "explore.noise": ("built", lambda r, get: r.c.explore_policy.module[1].noise == r.cfg.explore.noise),
