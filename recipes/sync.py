@@ -5,8 +5,9 @@
 A run directory holds everything its run logged (metrics.jsonl, tracking.json: params, tags,
 status, the artifacts' paths; recipes/tracking.py). This sends what the MLflow run lacks, creating
 the run if the store has none for it (tagged ``local_run_id``): metrics per (key, step), params,
-tags, artifacts per name and size, and the run's status. Running it twice sends nothing the second
-time. Default URI: the one the run logged to. Exit status 1 if an artifact's file is gone.
+tags, the artifacts whose current version (size, mtime) was not uploaded to that URI yet, and the
+run's status. Running it twice sends nothing the second time. Default URI: the one the run logged
+to. Exit status 1 if an artifact's file is gone.
 """
 
 from __future__ import annotations

@@ -16,10 +16,10 @@ goes offline and keeps writing the run directory; it tries again after ``retry_a
 the wait after each failed try up to ``max_retry_after_s``. Calls in between cost nothing. On
 reconnecting (and at the end of the run, and in ``python -m recipes.sync RUN_DIR``) it uploads
 what the MLflow run lacks: the same code path every time, idempotent per metric ``(key, step)``,
-per param, and per artifact (name and size), so a crash between the local and the MLflow write,
-a reconnect or a repeated sync never duplicates a metric row. A run that could not reach the
-store at its start has a local run id (the directory name); its MLflow run is created on the
-first successful upload, tagged ``local_run_id``.
+per param and per artifact version (size and mtime, recorded per tracking URI), so a crash
+between the local and the MLflow write, a reconnect or a repeated sync never duplicates a metric
+row. A run that could not reach the store at its start has a local run id (the directory name);
+its MLflow run is created on the first successful upload, tagged ``local_run_id``.
 
 Timeouts. MLflow reads its HTTP retry policy only from process-wide environment variables
 (``MLFLOW_HTTP_REQUEST_MAX_RETRIES`` / ``_TIMEOUT``, defaults 7 retries with exponential back-off
@@ -39,7 +39,6 @@ import math
 import os
 import subprocess
 import time
-import urllib.error
 import urllib.request
 import uuid
 import warnings
@@ -147,24 +146,35 @@ class LocalRun:
         for key, value in values.items():
             self.index[(key, step)] = value
 
-    def add_artifact(self, path: str | Path, artifact_path: str | None) -> None:
+    def add_artifact(self, path: str | Path, artifact_path: str | None) -> dict:
         """Records ``path`` (relative when inside the run directory) under ``artifact_path``; the same
-        destination file logged again replaces the older entry (as it does in MLflow)."""
+        destination file logged again replaces the older entry (as it does in MLflow). Returns the entry."""
         path = Path(path).resolve()
         try:
             stored = str(path.relative_to(self.dir.resolve()))
         except ValueError:
             stored = str(path)
-        entry = {"path": stored, "artifact_path": artifact_path}
+        entry = {"path": stored, "artifact_path": artifact_path, "uploaded": {}}
         dest = (artifact_path, path.name)
         self.meta["artifacts"] = [
             a for a in self.meta["artifacts"] if (a["artifact_path"], Path(a["path"]).name) != dest
         ] + [entry]
         self.save()
+        return entry
 
     def artifact_file(self, entry: dict) -> Path:
         path = Path(entry["path"])
         return path if path.is_absolute() else self.dir / path
+
+    @staticmethod
+    def version(path: Path) -> list[int]:
+        """What identifies the file's content for uploads: its size and modification time (ns)."""
+        st = path.stat()
+        return [st.st_size, st.st_mtime_ns]
+
+    def mark_uploaded(self, entry: dict, uri: str, version: list[int]) -> None:
+        entry.setdefault("uploaded", {})[uri] = version
+        self.save()
 
 
 def _metric_value(key: str, value: Any) -> float:
@@ -199,7 +209,6 @@ class _Remote:
         # what the MLflow run holds, asked once per connection (a fresh run holds nothing: nothing is asked)
         self.steps: dict[str, set[int]] | None = {} if fresh else None  # metric key -> steps
         self.params: dict[str, str] | None = {} if fresh else None
-        self._held: dict[str | None, dict[str, int | None]] = {}  # artifact dir -> {file name: size}
 
     # -- what the run already has (asked once per connection)
     def _load(self) -> None:
@@ -210,13 +219,6 @@ class _Remote:
         self.steps = {
             key: {m.step for m in self.client.get_metric_history(self.run_id, key)} for key in run.data.metrics
         }
-
-    def _artifacts_in(self, artifact_path: str | None) -> dict[str, int | None]:
-        if artifact_path not in self._held:
-            self._held[artifact_path] = {} if self.fresh else {
-                Path(f.path).name: f.file_size for f in self.client.list_artifacts(self.run_id, artifact_path) if not f.is_dir
-            }
-        return self._held[artifact_path]
 
     # -- uploads, each idempotent
     def push_metrics(self, rows: Sequence[dict]) -> int:
@@ -256,14 +258,15 @@ class _Remote:
             self.client.log_batch(self.run_id, tags=items[i:i + 100], synchronous=True)
         return len(items)
 
-    def push_artifact(self, path: Path, artifact_path: str | None) -> bool:
-        """Uploads ``path`` unless the run holds a file of that name and size there; True if uploaded."""
-        held = self._artifacts_in(artifact_path)
-        size = path.stat().st_size
-        if held.get(path.name) == size:
+    def push_artifact(self, local: LocalRun, entry: dict, uri: str) -> bool:
+        """Uploads the file of ``entry`` unless this version of it (size, mtime) was uploaded to ``uri``
+        already (an upload replaces the file of that name); True if uploaded."""
+        path = local.artifact_file(entry)
+        version = LocalRun.version(path)
+        if entry.get("uploaded", {}).get(uri) == version:
             return False
-        self.client.log_artifact(self.run_id, str(path), artifact_path)
-        held[path.name] = size
+        self.client.log_artifact(self.run_id, str(path), entry["artifact_path"])
+        local.mark_uploaded(entry, uri, version)
         return True
 
     def push_status(self, status: str, end_time: int | None) -> None:
@@ -279,8 +282,7 @@ def _connect(client, local: LocalRun, uri: str) -> _Remote:
     (a crash may have come between creating it and recording it), else a new one. Records its id."""
     run_id = local.meta["mlflow_runs"].get(uri)
     if run_id is not None:
-        client.get_run(run_id)  # raises if it is not there
-        return _Remote(client, run_id, fresh=False)
+        return _Remote(client, run_id, fresh=False)  # its first upload raises if the run is not there
     experiment = client.get_experiment_by_name(local.meta["experiment"])
     exp_id = experiment.experiment_id if experiment is not None else client.create_experiment(local.meta["experiment"])
     found = client.search_runs([exp_id], filter_string=f"tags.local_run_id = '{local.meta['run_id']}'", max_results=1)
@@ -297,7 +299,7 @@ def _connect(client, local: LocalRun, uri: str) -> _Remote:
     return remote
 
 
-def _push_all(remote: _Remote, local: LocalRun) -> dict[str, Any]:
+def _push_all(remote: _Remote, local: LocalRun, uri: str) -> dict[str, Any]:
     """Uploads whatever the MLflow run lacks of ``local``; the counts of what was sent, and the artifacts
     whose files are gone."""
     out = {
@@ -311,7 +313,7 @@ def _push_all(remote: _Remote, local: LocalRun) -> dict[str, Any]:
         path = local.artifact_file(entry)
         if not path.is_file():
             out["missing_artifacts"].append(str(path))
-        elif remote.push_artifact(path, entry["artifact_path"]):
+        elif remote.push_artifact(local, entry, uri):
             out["artifacts"] += 1
     remote.push_status(local.meta["status"], local.meta["end_time"])
     return out
@@ -344,7 +346,7 @@ def upload(run_dir: str | Path, tracking_uri: str | None = None, *, probe_timeou
     uri = tracking_uri or local.meta["tracking_uri"]
     _probe(uri, probe_timeout_s)
     remote = _connect(_client(uri), local, uri)
-    out = _push_all(remote, local)
+    out = _push_all(remote, local, uri)
     return {"run_id": local.meta["run_id"], "mlflow_run_id": remote.run_id, "tracking_uri": uri, **out}
 
 
@@ -496,7 +498,7 @@ class Tracker(Logger):
         try:
             _probe(self.tracking_uri, self.probe_timeout_s)
             remote = _connect(self._mlflow, self.local, self.tracking_uri)
-            _push_all(remote, self.local)
+            _push_all(remote, self.local, self.tracking_uri)
         except Exception as err:  # noqa: BLE001
             self._failed(err, what)
             return False
@@ -582,8 +584,8 @@ class Tracker(Logger):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"log_artifact: no file at {path}.")
-        self.local.add_artifact(path, artifact_path)
-        self._upload("logging an artifact", lambda r: r.push_artifact(path, artifact_path))
+        entry = self.local.add_artifact(path, artifact_path)
+        self._upload("logging an artifact", lambda r: r.push_artifact(self.local, entry, self.tracking_uri))
 
     def log_video(self, name: str, video, step: int | None = None, fps: int = 25, **kwargs) -> None:
         """Saves ``video`` (uint8, ``[T, C, H, W]``, or ``[N, T, C, H, W]`` whose last item is kept, as

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import http.client
 import importlib
+import importlib.util
 import json
 import os
 import shutil
@@ -270,7 +271,10 @@ def test_tracker_leaves_the_users_mlflow_state_and_environment_alone(tmp_path, m
     in another store stays active and untouched."""
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)  # restored after the test
     env_before = dict(os.environ)
-    importlib.reload(recipes.tracking)  # the module used to set MLFLOW_HTTP_REQUEST_* when imported
+    # executing the module (a fresh copy, not replacing the imported one) sets nothing: it used to
+    # set MLFLOW_HTTP_REQUEST_* when imported
+    spec = importlib.util.spec_from_file_location("tracking_copy", recipes.tracking.__file__)
+    spec.loader.exec_module(importlib.util.module_from_spec(spec))
     assert dict(os.environ) == env_before
     user_uri, tracker_uri = sqlite_store("user"), sqlite_store("tracker")
     previous_uri = mlflow.get_tracking_uri()
@@ -279,7 +283,7 @@ def test_tracker_leaves_the_users_mlflow_state_and_environment_alone(tmp_path, m
         with mlflow.start_run() as user_run:
             mlflow.log_metric("user/metric", 1.0, step=1)
             env_before = dict(os.environ)
-            t = recipes.tracking.Tracker("exp", tracker_uri, log_dir=tmp_path / "runs")
+            t = Tracker("exp", tracker_uri, log_dir=tmp_path / "runs")
             t.log_hparams({"x": 1})
             t.log_metrics({"eval/success_rate": 0.25}, step=5)
             t.set_tags({"method": "ours"})
@@ -326,6 +330,28 @@ def test_crash_between_local_and_mlflow_write_does_not_duplicate_a_row(tmp_path,
     assert len((t.run_dir / "metrics.jsonl").read_text().splitlines()) == 3
     assert upload(t.run_dir)["metric_values"] == 0  # nothing left to send
     assert _history(uri, t.run_id, "train/epoch") == [(100, 1.0), (200, 2.0), (300, 3.0)]
+
+
+def test_an_artifact_is_uploaded_again_when_it_changes(tmp_path, sqlite_store):
+    """A checkpoint keeps its size from epoch to epoch: a new version is uploaded all the same."""
+    uri = sqlite_store()
+    t = Tracker("exp", uri, log_dir=tmp_path / "runs")
+    ckpt = t.run_dir / "checkpoint.pt"
+    ckpt.write_bytes(b"epoch 1")
+    t.log_artifact(ckpt, "checkpoints")
+    ckpt.write_bytes(b"epoch 2")
+    t.log_artifact(ckpt, "checkpoints")
+    t.end()
+    client = mlflow.MlflowClient(uri)
+
+    def uploaded() -> bytes:
+        return Path(client.download_artifacts(t.run_id, "checkpoints/checkpoint.pt", str(tmp_path / "dl"))).read_bytes()
+
+    assert uploaded() == b"epoch 2"
+    assert upload(t.run_dir)["artifacts"] == 0  # this version is there
+    ckpt.write_bytes(b"epoch 3")
+    os.utime(ckpt, ns=(ckpt.stat().st_atime_ns, ckpt.stat().st_mtime_ns + 1_000_000))
+    assert upload(t.run_dir)["artifacts"] == 1 and uploaded() == b"epoch 3"
 
 
 def test_sync_refuses_a_directory_that_is_not_a_run(tmp_path, capsys):
