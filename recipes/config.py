@@ -9,17 +9,36 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from torchrl_demo.envs.fetch import FETCH_TASKS
+from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
+
+TASK_IDS = (*FETCH_TASKS, *STACK_TASKS)
+
 
 @dataclass
 class EnvConfig:
-    task: Literal["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4"] = "FetchPush-v4"
-    """gymnasium-robotics Fetch task id."""
+    task: Literal[TASK_IDS] = "FetchPush-v4"
+    """Task id: a gymnasium-robotics Fetch task, or block stacking FetchStack{N}-v0 / FetchStack{N}Step-v0
+    (defined in the top-level envs package)."""
+    reward: Literal["sparse", "step"] = "sparse"
+    """Stacking tasks: the sparse reward min_i 1[block i at its goal] (FetchStack{N}-v0) or the step reward
+    -1 + sum_i 1[...] (FetchStack{N}Step-v0); setting it selects that id. Fetch tasks: sparse only."""
     num_envs: int = 2
     """Training envs stepped together; episodes per cycle = num_envs * episodes_per_env (baselines' rollout_batch_size=2)."""
     parallel: bool = False
     """Step the training envs in worker processes (ParallelEnv) instead of as one batched FetchEnv in this process."""
     max_episode_steps: int = 50
-    """Episode length T; must equal the task's time limit (50 on Fetch), checked at start."""
+    """Episode length T; must equal the task's time limit (50 on Fetch, 50 * (N - 1) for stacking N blocks),
+    checked at start."""
+
+    def __post_init__(self):
+        # the reward kind and the stacking id name the same thing: keep them in agreement
+        if self.task in STACK_TASKS:
+            n, kind = parse_stack_task(self.task)
+            if self.reward == "step" and kind == "sparse":
+                self.task = stack_task_id(n, "step")
+            elif kind == "step":
+                self.reward = "step"
 
 
 @dataclass
@@ -65,6 +84,10 @@ class AgentConfig:
     init_actor: str | None = None
     """Checkpoint whose actor (weights and normalisers) starts this run, e.g. a bc run's
     runs/<run_id>/best.pt (the paper's "BC+HER"); None: random initialisation."""
+    actor: Literal["mlp", "attention"] | None = None
+    """Actor network: mlp (agent.hidden) or the paper's attention over (block, goal) slots, for stacking
+    tasks (3x128 query head, 5x256 after; torchrl_demo.modules.attention); None: attention for stacking
+    with 4 or more blocks (the paper), mlp otherwise. The critic is always an mlp."""
 
 
 @dataclass
@@ -83,6 +106,10 @@ class DemoConfig:
     """Demo set directory (format: demos/README.md; make one with `python -m demos.collect`); None: no demos."""
     batch_size: int = 128
     """Demo rows added to every batch (N_D), relabelled by their own HER sampler."""
+    reset_prob: float = 0.0
+    """Probability that a training episode starts from a demonstration state, with the demonstration's final
+    achieved goal (DemoStateReset; the paper's "Ours, Resets"); needs a demo set with simulator states.
+    Never in evaluation. 0: every episode starts from the env's own reset."""
     collect_missing: bool = False
     """If `path` is the task's default demo set (recipes.presets.default_demo_path, e.g.
     demos/data/push_100) and does not exist, make it first: 100 episodes of the default scripted
@@ -247,6 +274,7 @@ RANGES: dict[str, Range] = {
     "explore.noise_scale": _COUNT0,
     "explore.random_eps": _PROB,
     "demo.batch_size": _COUNT,
+    "demo.reset_prob": _PROB,
     "train.epochs": _COUNT,
     "train.cycles": _COUNT,
     "train.episodes_per_env": _COUNT,
@@ -346,6 +374,17 @@ def config_problems(cfg: Config) -> list[str]:
                 f"{flag('demo.path')} {demo.path}: does not exist; make it with `python -m demos.collect --task "
                 f"{env.task} --episodes 100 --out {demo.path}`{hint}"
             )
+    if valid("env.task", "env.reward") and env.task in FETCH_TASKS and env.reward != "sparse":
+        problems.append(f"{flag('env.reward')} {env.reward}: {env.task} has only the sparse reward (step: stacking tasks)")
+    if valid("env.task", "agent.actor") and agent.actor == "attention" and env.task not in STACK_TASKS:
+        problems.append(
+            f"{flag('agent.actor')} attention: attends over the blocks of a stacking task, {env.task} has none"
+        )
+    if valid("demo.reset_prob", "demo.path", "train.collect") and demo.reset_prob > 0 and (
+        demo.path is None or not train.collect
+    ):
+        why = "set --demo.path" if demo.path is None else "it acts on training episodes (train.collect=False has none)"
+        problems.append(f"{flag('demo.reset_prob')} {demo.reset_prob}: resets to demonstration states need demos; {why}")
     if valid("log.method", "agent.init_actor") and cfg.log.method == "bc_her" and agent.init_actor is None:
         problems.append(
             f"{flag('agent.init_actor')}: method bc_her starts from a BC policy: pass --agent.init-actor "

@@ -27,7 +27,7 @@ import os
 from pathlib import Path
 
 from recipes.stats import wilson_interval
-from recipes.tracking import DEFAULT_TRACKING_URI
+from recipes.tracking import DEFAULT_TRACKING_URI, mlflow_run_id
 from recipes.train import make_networks
 from torchrl_demo.envs import make_fetch_env
 from torchrl_demo.objectives import GoalDDPGLoss
@@ -62,7 +62,7 @@ def evaluate_checkpoint(
     try:
         policy, actor, critic = make_networks(
             env, hidden=tuple(config["agent.hidden"]), norm_eps=config["agent.norm_eps"],
-            norm_clip=config["agent.norm_clip"],
+            norm_clip=config["agent.norm_clip"], task=task, actor=config.get("agent.actor"),
         )
         try:
             GoalDDPGLoss(actor, critic).load_state_dict(state["loss"])
@@ -85,6 +85,21 @@ def log_result(client, run_id: str, name: str, result: dict) -> None:
     step = (result["updates"] if result["offline"] else result["env_steps"]) or 0
     for key in ("success_rate", "episodes"):
         client.log_metric(run_id, f"{prefix}/{key}", float(result[key]), step=int(step))
+
+
+def _run_id(run_dir: Path, tracking_uri: str) -> str:
+    """The MLflow run of a run directory on ``tracking_uri``: the one its tracker recorded (a run that
+    started offline has a local id until its first upload), else the directory's name."""
+    try:
+        run_id = mlflow_run_id(run_dir, tracking_uri)
+    except FileNotFoundError:  # no tracking.json: a directory named after its MLflow run
+        return run_dir.name
+    if run_id is None:
+        raise ValueError(
+            f"evaluate --log-to-run: {run_dir} was never uploaded to {tracking_uri}; run "
+            f"`python -m recipes.sync {run_dir} --tracking-uri {tracking_uri}` first."
+        )
+    return run_id
 
 
 def checkpoints_of(run_ids: list[str], out_dir: str | Path) -> list[Path]:
@@ -130,7 +145,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         )
         if client is not None:
             stem = path.resolve().stem
-            log_result(client, path.resolve().parent.name, NAMES.get(stem, stem), out)
+            log_result(client, _run_id(path.resolve().parent, args.tracking_uri), NAMES.get(stem, stem), out)
         results.append({**out, "path": str(path)})
     return results
 

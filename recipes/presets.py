@@ -2,7 +2,14 @@
 
 Paper names (Nair et al. 2018, Fig. 3 and 5): ``her`` = "HER", ``ours`` = "Ours", ``bc`` =
 "BC", ``bc-her`` = "BC+HER", ``no-bc`` = "No BC" (demo buffer only), ``no-qfilter`` = "No Q-Filter",
-``no-her`` = "No HER". The ``-paper`` presets use the paper's network and batch sizes.
+``no-her`` = "No HER", ``ours-resets`` = "Ours, Resets" (stacking). The ``-paper`` presets use the
+paper's network and batch sizes.
+
+Stacking presets ``stack{N}-{method}`` (N = 2..6, the paper's Table 1) run ``FetchStack{N}-v0``
+(``--env.reward step``: ``FetchStack{N}Step-v0``) with episodes of ``50 * (N - 1)`` steps and the same
+sizes as the Fetch presets (3x256, batch 256 + 128 demo rows, not the paper's 4x256 and 1024 + 128: an
+update at batch 1152 costs 3-5x one at 384 on the project's 2-core CPUs, docs/differences.md); the
+actor is the paper's attention network for N >= 4 (``--agent.actor``).
 """
 
 from __future__ import annotations
@@ -10,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 
 from recipes.config import AgentConfig, Config, EnvConfig, ExploreConfig, TrainConfig
+from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
 
 TASKS = {
     "reach": "FetchReach-v4",
@@ -19,10 +27,27 @@ TASKS = {
 }
 
 
+# the stacking tasks of the paper's table (Stack1 starts solved: g_A is block A's start)
+STACK_SIZES = range(2, 7)
+
+
 def default_demo_path(task: str) -> str:
-    """Where ``demo.collect_missing`` puts a task's default demo set (100 scripted episodes, seed 0)."""
+    """Where ``demo.collect_missing`` puts a task's default demo set (100 scripted episodes, seed 0):
+    ``demos/data/push_100``, ``demos/data/stack3_100`` (one per block count: the sparse and step
+    stacking tasks share a world, and HER recomputes every reward)."""
+    if task in STACK_TASKS:
+        n, _ = parse_stack_task(task)
+        return f"demos/data/stack{n}_100"
     short = next(k for k, v in TASKS.items() if v == task)
     return f"demos/data/{short.replace('-', '_')}_100"
+
+
+def episode_steps(task: str) -> int:
+    """The task's time limit: 50 on Fetch, ``50 * (N - 1)`` for stacking N > 1 blocks (50 for N = 1)."""
+    if task in STACK_TASKS:
+        n, _ = parse_stack_task(task)
+        return 50 * max(n - 1, 1)
+    return 50
 
 
 def _with(cfg: Config, **sections) -> Config:
@@ -35,7 +60,7 @@ def _with(cfg: Config, **sections) -> Config:
 def her(task: str) -> Config:
     """DDPG+HER, openai/baselines ``her`` defaults with one MPI worker: 3x256, batch 256, 2 episodes and
     40 updates per cycle, 50 cycles per epoch, gaussian noise 0.2, random actions 0.3."""
-    return Config(env=EnvConfig(task=task, num_envs=2))
+    return Config(env=EnvConfig(task=task, num_envs=2, max_episode_steps=episode_steps(task)))
 
 
 def ours(task: str, base: Config | None = None) -> Config:
@@ -65,6 +90,12 @@ def no_her(task: str) -> Config:
     return _with(ours(task), her={"k": 0.0}, log={"method": "no_her"})
 
 
+def ours_resets(task: str) -> Config:
+    """"Ours, Resets": ours, and half of the training episodes start from a demonstration state with the
+    demonstration's final achieved goal (the paper resets "some"; --demo.reset-prob); never in evaluation."""
+    return _with(ours(task), demo={"reset_prob": 0.5}, log={"method": "ours_resets"})
+
+
 def bc(task: str) -> Config:
     """"BC": supervised regression of the demo actions (mean squared error, original goals), offline:
     no env steps; 20 epochs of 10 cycles of 40 updates on batches of 128 demo rows, evaluated per epoch."""
@@ -87,7 +118,7 @@ def paper(task: str) -> Config:
     """DDPG+HER with Nair et al. (2018)'s Training Details: 4x256, batch N=1024, uniform +-10% noise,
     random actions with p=0.1, L2 regularisation 5e-3, Adam 1e-3, gamma 0.98."""
     return Config(
-        env=EnvConfig(task=task, num_envs=2),
+        env=EnvConfig(task=task, num_envs=2, max_episode_steps=episode_steps(task)),
         agent=AgentConfig(hidden=(256, 256, 256, 256), weight_decay=5e-3),
         explore=ExploreConfig(noise="uniform", noise_scale=0.1, random_eps=0.1),
         train=TrainConfig(batch_size=1024),
@@ -104,6 +135,7 @@ METHODS = {
     "no-her": no_her,
     "paper": paper,
     "ours-paper": lambda task: ours(task, paper(task)),
+    "ours-resets": ours_resets,
 }
 _DOCS = {
     "her": "DDPG+HER, openai/baselines' single-worker settings (paper: HER)",
@@ -115,7 +147,10 @@ _DOCS = {
     "no-her": "ablation No HER: ours without hindsight relabelling",
     "paper": "DDPG+HER with the paper's hyperparameters (4x256, batch 1024)",
     "ours-paper": "the paper's method with its hyperparameters (4x256, batch 1024 + 128 demo rows)",
+    "ours-resets": "the paper's Ours, Resets: ours + half of the training episodes start from a demo state",
 }
+# The paper's stacking comparison (Table 1, Fig. 6-7).
+STACK_METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter")
 
 
 def reach_ci() -> Config:
@@ -130,5 +165,10 @@ def presets() -> dict[str, tuple[str, Config]]:
     for short, task in TASKS.items():
         for name, make in METHODS.items():
             out[f"{short}-{name}"] = (f"{task}: {_DOCS[name]}", make(task))
+    for n in STACK_SIZES:
+        task = stack_task_id(n)
+        for name in STACK_METHODS:
+            out[f"stack{n}-{name}"] = (f"{task} (--env.reward step: {stack_task_id(n, 'step')}): {_DOCS[name]}",
+                                       METHODS[name](task))
     out["reach-ci"] = ("FetchReach-v4, short run that stops at 90% eval success", reach_ci())
     return out

@@ -27,14 +27,16 @@ from torchrl.collectors import Collector
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
+import envs  # noqa: F401  (registers the stacking tasks FetchStack{N}[Step]-v0)
 from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, flatten
 from recipes.plot import plot_curves
 from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
-from torchrl_demo.envs import FetchEnv, fetch_reward_fn, make_fetch_env
+from torchrl_demo.envs import STACK_TASKS, DemoStateReset, FetchEnv, fetch_reward_fn, make_fetch_env, parse_stack_task
 from torchrl_demo.envs.fetch import register_fetch_envs
+from torchrl_demo.envs.stack_layout import same_world
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
 from torchrl_demo.trainers import (
@@ -71,12 +73,23 @@ class Components:
     demo_metadata: dict | None = None
 
 
-def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float):
-    """``(policy, actor, critic)`` sized from ``env``'s specs (observation, goal, action bounds)."""
+def actor_kind(task: str, actor: str | None) -> str:
+    """The actor network of a run: ``agent.actor``, or by default (None) the paper's choice, the
+    attention network for stacking 4 or more blocks and an MLP otherwise."""
+    if actor is not None:
+        return actor
+    return "attention" if task in STACK_TASKS and parse_stack_task(task)[0] >= 4 else "mlp"
+
+
+def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float, task: str, actor: str | None = None):
+    """``(policy, actor, critic)`` sized from ``env``'s specs (observation, goal, action bounds), with the
+    actor network :func:`actor_kind` gives for ``task``."""
     obs_spec, action_spec = env.observation_spec_unbatched, env.action_spec_unbatched
+    kind = actor_kind(task, actor)
     return make_actor_critic(
         obs_spec["observation"].shape[-1], obs_spec["desired_goal"].shape[-1],
         action_spec.space.low, action_spec.space.high, hidden=hidden, norm_eps=norm_eps, norm_clip=norm_clip,
+        actor=kind, n_blocks=parse_stack_task(task)[0] if kind == "attention" else None,
     )
 
 
@@ -96,13 +109,20 @@ def build(cfg: Config, segment: int = 0) -> Components:
     torch.manual_seed(seeds.int_seed("init", segment))
     if cfg.train.threads is not None:
         torch.set_num_threads(cfg.train.threads)
+    # "Ours, Resets": training episodes may start from demonstration states; the evaluation env never does
+    demo_reset = None
+    if cfg.demo.reset_prob > 0:
+        demo_reset = DemoStateReset.from_demo_set(
+            cfg.demo.path, p=cfg.demo.reset_prob, task=_demo_task(cfg), seed=seeds.int_seed("demo_reset", segment)
+        )
     env = make_fetch_env(
         cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
-        seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment),
+        seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
     )
     eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=seeds.env_seeds("eval_env", cfg.eval.num_envs, segment))
     policy, actor, critic = make_networks(
-        env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip
+        env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip,
+        task=cfg.env.task, actor=cfg.agent.actor,
     )
     action_spec = env.action_spec_unbatched
     exploration = GoalExploration(
@@ -148,7 +168,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
         )
     demos = demo_metadata = None
     if cfg.demo.path is not None:
-        episodes, demo_metadata = load_demo_set(cfg.demo.path, task=cfg.env.task, env=env)
+        episodes, demo_metadata = load_demo_set(cfg.demo.path, task=_demo_task(cfg), env=env)
         demos = make_demo_buffer(
             episodes, sampler.reward_fn, batch_size=cfg.demo.batch_size, strategy=cfg.her.strategy, k=cfg.her.k,
             generator=seeds.generator("demo_replay", segment),
@@ -174,6 +194,18 @@ def _step(cfg: Config, env_steps: int, updates: int) -> int:
 
 def _extra(cfg: Config, epoch: int, env_steps: int, updates: int, best: float) -> dict:
     return {"epoch": epoch + 1, "env_steps": env_steps, "updates": updates, "best": best, "config": flatten(cfg)}
+
+
+def _demo_task(cfg: Config) -> str:
+    """The task a demo set must have been recorded on: the run's, or for stacking the other reward
+    kind with the same blocks (same world; HER recomputes every reward), whichever the set names."""
+    import json
+
+    try:
+        recorded = json.loads((Path(cfg.demo.path) / "metadata.json").read_text()).get("task")
+    except (OSError, ValueError):
+        return cfg.env.task  # load_demo_set reports what is wrong with the set
+    return recorded if isinstance(recorded, str) and same_world(recorded, cfg.env.task) else cfg.env.task
 
 
 def _saved_epoch(cfg: Config) -> int:
@@ -270,10 +302,13 @@ def main(cfg: Config) -> dict:
     learn_from, agent_rows, demo_rows = (
         (c.buffer, cfg.train.batch_size, c.demos) if batches is not None else (c.demos, cfg.demo.batch_size, None)
     )
+    # in-process training env: the demo-state reset transform's counts give the fraction it started
+    reset_counter = c.env.transform if isinstance(getattr(c.env, "transform", None), DemoStateReset) else None
     status = "FAILED"
     try:
         for epoch in bar:
             t_epoch = time.perf_counter()
+            resets_before = (reset_counter.resets, reset_counter.demo_resets) if reset_counter else None
             train_success, terms = [], []
             for _ in range(cfg.train.cycles):
                 if batches is not None:
@@ -314,6 +349,9 @@ def main(cfg: Config) -> dict:
                 metrics[name] = mean
             if train_success:
                 metrics["train/success_rate"] = sum(train_success) / len(train_success)
+            if reset_counter is not None and reset_counter.resets > resets_before[0]:
+                metrics["train/demo_reset_fraction"] = (reset_counter.demo_resets - resets_before[1]) / (
+                    reset_counter.resets - resets_before[0])
             history.append(metrics)
             improved = ev["success_rate"] > best
             best = max(best, ev["success_rate"])

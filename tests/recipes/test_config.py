@@ -56,8 +56,10 @@ def test_defaults_and_presets_are_valid(tmp_path):
         if cfg.log.method == "bc_her":  # starts from a BC checkpoint, which must exist
             cfg = _with(cfg, agent={"init_actor": str(checkpoint)})
         assert config_problems(cfg) == [], name
-        # baselines' update-to-data ratio: 40 updates per cycle of 2 episodes of 50 steps
-        assert (cfg.updates_per_cycle(), cfg.env_steps_per_cycle()) == (40, 100), name
+        # baselines' update-to-data ratio: 40 updates per cycle of 2 episodes of 50 steps (stacking N blocks:
+        # 2 episodes of 50 (N - 1) steps, the same ratio)
+        steps = 100 * max(1, int(name[5]) - 1) if name.startswith("stack") else 100
+        assert (cfg.updates_per_cycle(), cfg.env_steps_per_cycle()) == (0.4 * steps, steps), name
 
 
 def _outside(allowed: Range, kind: type) -> list:

@@ -253,6 +253,42 @@ def video(store):
         return run_main(cfg)
 
 
+class _RandomActor:
+    """A seeded 'demonstrator' of random actions: enough for a demo set with simulator states."""
+
+    def __init__(self, seed):
+        import numpy as np
+
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self):
+        pass
+
+    def act(self, obs, goal):
+        return self.rng.uniform(-1, 1, 4).astype("float32")
+
+
+@pytest.fixture(scope="module")
+def stacking(store):
+    """A 2-block stacking build: the step reward, the attention actor, resets to demonstration states."""
+    import gymnasium as gym
+
+    from demos.collect import record_episode
+    from torchrl_demo.data.demos import save_demo_set
+
+    env = gym.make("FetchStack2-v0")
+    episodes = torch.stack([record_episode(env, _RandomActor(i), seed=i)[0] for i in range(2)])
+    env.close()
+    save_demo_set(store / "stack2_demos", episodes, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
+    cfg = _with(custom_config(store), env={"task": "FetchStack2-v0", "reward": "step", "num_envs": 2},
+                agent={"actor": "attention", "clip_target": True},
+                demo={"path": str(store / "stack2_demos"), "reset_prob": 0.5},
+                train={"episodes_per_env": 1, "updates_per_step": 0.03})
+    c = build(cfg)
+    yield Result(cfg, c=c)
+    _shutdown(c)
+
+
 @pytest.fixture(scope="module")
 def wrong_length(store):
     cfg = _with(custom_config(store), env={"max_episode_steps": 40}, train={"updates_per_step": 0.025})
@@ -336,6 +372,10 @@ _BAR = re.compile(r"epoch: +\d+%")
 
 EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]] = {
     "env.task": ("built", lambda r, get: r.c.env.task == r.c.eval_env.task == r.cfg.env.task),
+    # the step variant of the stacking task, its reward range (-1, N-1) setting the target clip
+    "env.reward": ("stacking", lambda r, get: r.c.env.task == r.c.eval_env.task == "FetchStack2Step-v0"
+                   and r.c.sampler.reward_fn.reward_range == (-1.0, 1.0)
+                   and r.c.loss.target_range == pytest.approx((-1 / (1 - r.cfg.agent.gamma), 1 / (1 - r.cfg.agent.gamma)))),
     "env.num_envs": ("built", lambda r, get: r.c.env.batch_size == torch.Size([r.cfg.env.num_envs])),
     "env.parallel": ("parallel", lambda r, get: isinstance(r.c.env, ParallelEnv)
                      and r.c.env.batch_size == torch.Size([r.cfg.env.num_envs])),
@@ -363,10 +403,15 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
                        and r.last["train/bc_accept"] == 1.0),
     "agent.bc_reduction": ("offline", lambda r, get: r.c.loss.bc_reduction == r.cfg.agent.bc_reduction),
     "agent.init_actor": ("bc_her", _check_init_actor),
+    "agent.actor": ("stacking", lambda r, get: type(r.c.loss.actor.net).__name__ == "BlockAttentionNet"
+                    and r.c.loss.actor.net.n_blocks == 2 and type(r.c.loss.target_actor.net).__name__ == "BlockAttentionNet"),
     "explore.noise": ("built", lambda r, get: r.c.explore_policy.module[1].noise == r.cfg.explore.noise),
     "explore.noise_scale": ("built", lambda r, get: r.c.explore_policy.module[1].noise_scale == r.cfg.explore.noise_scale),
     "explore.random_eps": ("built", lambda r, get: r.c.explore_policy.module[1].random_eps == r.cfg.explore.random_eps),
     "demo.path": ("demo", _check_demo_path),
+    # on the training env only: evaluation episodes start from the env's own resets
+    "demo.reset_prob": ("stacking", lambda r, get: type(r.c.env.transform).__name__ == "DemoStateReset"
+                        and r.c.env.transform.p == r.cfg.demo.reset_prob and type(r.c.eval_env).__name__ == "FetchEnv"),
     "demo.batch_size": ("demo", lambda r, get: r.c.demos._batch_size == r.last["train/demo_rows"] == r.cfg.demo.batch_size),
     "demo.collect_missing": ("offline", lambda r, get: json.loads(
         (r.extra["demo_dir"] / "metadata.json").read_text())["num_episodes"] == 100),
@@ -476,6 +521,7 @@ def test_method_presets_differ_only_where_the_paper_says():
         "no-bc": {"agent.lambda_rl": 1.0, "agent.lambda_bc": 0.0, "log.method": "no_bc"},
         "no-qfilter": {"agent.q_filter": False, "log.method": "no_qfilter"},
         "no-her": {"her.k": 0.0, "log.method": "no_her"},
+        "ours-resets": {"demo.reset_prob": 0.5, "log.method": "ours_resets"},
         "bc": {"her.k": 0.0, "agent.lambda_rl": 0.0, "agent.lambda_bc": 1.0, "agent.q_filter": False,
                "agent.bc_reduction": "mean", "train.collect": False, "train.epochs": 20, "train.cycles": 10,
                "log.method": "bc"},
@@ -488,7 +534,8 @@ def test_method_presets_differ_only_where_the_paper_says():
     assert {k: v for k, v in bc_her.items() if her[k] != v} == {"log.method": "bc_her", "agent.init_actor": __file__}
     paper = flatten(cli(["pick-and-place-ours-paper"]))
     assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] is None
-    assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper"}
+    assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper",
+                            "ours-resets"}
     # each description gives the paper's name of the method
     assert all("paper" in d or "ablation" in d for name, (d, _) in presets().items() if name != "reach-ci")
 

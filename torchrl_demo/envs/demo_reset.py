@@ -113,7 +113,9 @@ class DemoStateReset(Transform):
     def _check(self, env) -> None:
         from torchrl_demo.envs.sim_state import sim_state_size
 
-        if env.task != self.task:
+        from torchrl_demo.envs.stack_layout import same_world
+
+        if not same_world(env.task, self.task):  # a stacking task's sparse and step ids share one world
             raise ValueError(f"DemoStateReset: the demonstrations are of {self.task!r}, the env runs {env.task!r}.")
         size = sim_state_size(env.gym_envs[0])
         if self.states.shape[-1] != size:

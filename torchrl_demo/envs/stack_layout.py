@@ -52,6 +52,7 @@ __all__ = [
     "stack_n_blocks",
     "split_stack_observation",
     "split_stack_goal",
+    "same_world",
 ]
 
 MAX_STACK_BLOCKS = 6
@@ -99,6 +100,17 @@ def parse_stack_task(task: str) -> tuple[int, str]:
         return _PARSED[task]
     except (KeyError, TypeError):
         raise ValueError(f"Unknown stacking task {task!r}; expected one of {STACK_TASKS}.") from None
+
+
+def same_world(task_a: str, task_b: str) -> bool:
+    """Whether two task ids simulate the same world: equal ids, or stacking ids with the same block
+    count (``FetchStack4-v0`` and ``FetchStack4Step-v0`` differ only in the reward, which HER
+    recomputes for every sampled row): their demonstrations and simulator states are interchangeable."""
+    if task_a == task_b:
+        return True
+    if task_a in _PARSED and task_b in _PARSED:
+        return _PARSED[task_a][0] == _PARSED[task_b][0]
+    return False
 
 
 def stack_obs_dim(n_blocks: int) -> int:

@@ -87,11 +87,19 @@ def make_actor_critic(
     hidden: Sequence[int] = (256, 256, 256),
     norm_eps: float = 0.01,
     norm_clip: float = 5.0,
+    actor: str = "mlp",
+    n_blocks: int | None = None,
     observation_key: str = "observation",
     goal_key: str = "desired_goal",
     action_key: str = "action",
 ) -> tuple[TensorDictModule, GoalActor, GoalCritic]:
     """Builds the actor and critic (sharing one pair of normalisers).
+
+    ``actor="mlp"``: the actor's ``net`` is an MLP of widths ``hidden``; ``actor="attention"``: the
+    paper's attention network over the ``n_blocks`` (block, goal) slots of a stacking observation
+    (:class:`~torchrl_demo.modules.attention.BlockAttentionNet`; ``hidden`` then sizes the critic
+    only). Either way the actor is a :class:`GoalActor` (normalisers, ``tanh`` and action scale,
+    target copies, checkpoints, BC: all the same).
 
     Returns ``(policy, actor, critic)``: ``policy`` is the actor as a ``TensorDictModule``
     (``[observation, desired_goal] -> action``) for envs and collectors; ``actor``/``critic`` are
@@ -102,7 +110,22 @@ def make_actor_critic(
     obs_norm = RunningNormalizer(obs_dim, eps=norm_eps, clip=norm_clip)
     goal_norm = RunningNormalizer(goal_dim, eps=norm_eps, clip=norm_clip)
     scale = _ActionScale(action_low, action_high)
-    actor = GoalActor(mlp(obs_dim + goal_dim, action_dim, hidden), obs_norm, goal_norm, scale)
+    if actor == "mlp":
+        actor_net = mlp(obs_dim + goal_dim, action_dim, hidden)
+    elif actor == "attention":
+        from torchrl_demo.modules.attention import BlockAttentionNet
+
+        if n_blocks is None:
+            raise ValueError("make_actor_critic: actor='attention' needs n_blocks (the stacking task's block count).")
+        actor_net = BlockAttentionNet(n_blocks, action_dim)
+        if actor_net.in_dim != obs_dim + goal_dim:
+            raise ValueError(
+                f"make_actor_critic: a {n_blocks}-block attention actor reads {actor_net.in_dim} entries, the env "
+                f"gives observation {obs_dim} + goal {goal_dim}."
+            )
+    else:
+        raise ValueError(f"make_actor_critic: actor must be 'mlp' or 'attention', got {actor!r}.")
+    actor = GoalActor(actor_net, obs_norm, goal_norm, scale)
     critic = GoalCritic(mlp(obs_dim + goal_dim + action_dim, 1, hidden), obs_norm, goal_norm, scale)
     policy = TensorDictModule(actor, in_keys=[observation_key, goal_key], out_keys=[action_key])
     return policy, actor, critic

@@ -28,7 +28,7 @@ import torch
 __all__ = ["ROLES", "SeedTree", "EVAL_TASKS", "SELECTION_TASKS"]
 
 # The order is part of the format: a role's index is the first spawn-key word. Append only.
-ROLES = ("train_env", "eval_env", "explore", "replay", "demo_replay", "init", "demos")
+ROLES = ("train_env", "eval_env", "explore", "replay", "demo_replay", "init", "demos", "demo_reset")
 
 
 class SeedTree:

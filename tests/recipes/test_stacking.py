@@ -1,0 +1,101 @@
+"""The stacking presets of the paper's table, resets to demonstration states in training only, and
+the attention actor through training, checkpoints and re-evaluation."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from recipes.evaluate import evaluate_checkpoint
+from recipes.presets import presets
+from recipes.train import actor_kind, build, cli, main
+from torchrl_demo.envs import DemoStateReset, FetchEnv, split_stack_observation
+
+pytestmark = pytest.mark.mujoco
+METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter")
+
+
+def test_stacking_presets():
+    table = presets()
+    for n in range(2, 7):
+        for method in METHODS:
+            cfg = table[f"stack{n}-{method}"][1]
+            assert cfg.env.task == f"FetchStack{n}-v0" and cfg.env.max_episode_steps == 50 * (n - 1)
+            assert actor_kind(cfg.env.task, cfg.agent.actor) == ("attention" if n >= 4 else "mlp")
+        assert table[f"stack{n}-ours-resets"][1].demo.reset_prob == 0.5
+        assert table[f"stack{n}-ours"][1].demo.reset_prob == 0.0
+        assert table[f"stack{n}-ours"][1].demo.path == f"demos/data/stack{n}_100"
+    step = cli(["stack4-ours", "--env.reward", "step"])
+    assert step.env.task == "FetchStack4Step-v0" and step.demo.path == "demos/data/stack4_100"
+    with pytest.raises(SystemExit):
+        cli(["push-her", "--env.reward", "step"])  # Fetch tasks have the sparse reward only
+
+
+class RandomActor:
+    def __init__(self, seed):
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self):
+        pass
+
+    def act(self, obs, goal):
+        return self.rng.uniform(-1, 1, 4).astype(np.float32)
+
+
+def small(cfg, tmp_path):
+    return dataclasses.replace(
+        cfg,
+        env=dataclasses.replace(cfg.env, num_envs=1),
+        agent=dataclasses.replace(cfg.agent, hidden=(16,)),
+        train=dataclasses.replace(cfg.train, epochs=1, cycles=1, updates_per_step=0.02, batch_size=16,
+                                  buffer_size=1000, threads=1),
+        demo=dataclasses.replace(cfg.demo, batch_size=8),
+        eval=dataclasses.replace(cfg.eval, n_test_rollouts=1, num_envs=1),
+        log=dataclasses.replace(cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path / "runs"),
+                                progress=False),
+    )
+
+
+def test_resets_to_demo_states_in_training_never_in_evaluation(tmp_path):
+    import gymnasium as gym
+
+    from demos.collect import record_episode
+    from torchrl_demo.data.demos import save_demo_set
+
+    env = gym.make("FetchStack2-v0")
+    demos = torch.stack([record_episode(env, RandomActor(i), seed=i)[0] for i in range(3)])
+    env.close()
+    save_demo_set(tmp_path / "d", demos, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
+    cfg = cli(["stack2-ours-resets", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
+               "--eval.num-envs", "4", "--log.out-dir", str(tmp_path / "runs")])
+    c = build(cfg)
+    try:
+        assert isinstance(c.env.transform, DemoStateReset) and isinstance(c.eval_env, FetchEnv)
+        fresh = FetchEnv("FetchStack2-v0")
+        home = fresh.reset()["observation"][:3]  # the gripper's start: the same in every own reset
+        recorded = torch.cat([demos["observation"], demos["next", "observation"][:, -1:]], 1).flatten(0, 1)
+        for _ in range(5):
+            train = c.env.reset()["observation"]
+            dist = (train[:, None] - recorded[None]).abs().amax(-1).amin(-1)
+            assert (dist < 1e-2).all()  # every training episode starts at a recorded demo state
+            ev = c.eval_env.reset()["observation"]
+            grip, blocks = split_stack_observation(ev, 2)
+            assert torch.allclose(grip[:, :3], home.expand(4, 3), atol=1e-6)  # the env's own start
+            # blocks at rest as the env's reset places them (velocities relative to the settling gripper: ~2e-5)
+            assert blocks[..., 6:12].abs().max() < 1e-4
+        # demo starts run the usual 50 steps
+        rollout = c.env.rollout(60, break_when_any_done=False)
+        assert rollout["next", "done"][:, 49].all() and not rollout["next", "done"][:, :49].any()
+    finally:
+        c.collector.shutdown()
+
+
+def test_attention_actor_trains_checkpoints_and_reevaluates(tmp_path):
+    cfg = small(cli(["stack4-her"]), tmp_path)
+    summary = main(cfg)
+    ckpt = tmp_path / "runs" / summary["run_id"] / "checkpoint.pt"
+    saved = torch.load(ckpt, weights_only=True)["loss"]
+    assert any(k.startswith("actor.net.query.") for k in saved)  # the attention actor was trained and saved
+    out = evaluate_checkpoint(ckpt, 2, num_envs=1)  # rebuilt from the checkpoint's config
+    assert out["task"] == "FetchStack4-v0" and out["episodes"] == 2
