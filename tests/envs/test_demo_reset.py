@@ -18,7 +18,8 @@ TOL = 1e-2  # observation after a restore vs the recorded one (see check_restore
 
 
 class RandomActor:
-    """A 'demonstrator' of random actions (any task), seeded."""
+    """A 'demonstrator' of random actions (any task), seeded: enough for a demo set with simulator
+    states (also used by tests/recipes)."""
 
     def __init__(self, seed):
         self.rng = np.random.default_rng(seed)

@@ -3,13 +3,13 @@ the attention actor through training, checkpoints and re-evaluation."""
 
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
 
 from recipes.evaluate import evaluate_checkpoint
 from recipes.presets import presets
 from recipes.train import actor_kind, build, cli, main
+from tests.envs.test_demo_reset import RandomActor
 from torchrl_demo.envs import DemoStateReset, FetchEnv, split_stack_observation
 
 pytestmark = pytest.mark.mujoco
@@ -30,17 +30,6 @@ def test_stacking_presets():
     assert step.env.task == "FetchStack4Step-v0" and step.demo.path == "demos/data/stack4_100"
     with pytest.raises(SystemExit):
         cli(["push-her", "--env.reward", "step"])  # Fetch tasks have the sparse reward only
-
-
-class RandomActor:
-    def __init__(self, seed):
-        self.rng = np.random.default_rng(seed)
-
-    def reset(self):
-        pass
-
-    def act(self, obs, goal):
-        return self.rng.uniform(-1, 1, 4).astype(np.float32)
 
 
 def small(cfg, tmp_path):

@@ -253,31 +253,17 @@ def video(store):
         return run_main(cfg)
 
 
-class _RandomActor:
-    """A seeded 'demonstrator' of random actions: enough for a demo set with simulator states."""
-
-    def __init__(self, seed):
-        import numpy as np
-
-        self.rng = np.random.default_rng(seed)
-
-    def reset(self):
-        pass
-
-    def act(self, obs, goal):
-        return self.rng.uniform(-1, 1, 4).astype("float32")
-
-
 @pytest.fixture(scope="module")
 def stacking(store):
     """A 2-block stacking build: the step reward, the attention actor, resets to demonstration states."""
     import gymnasium as gym
 
     from demos.collect import record_episode
+    from tests.envs.test_demo_reset import RandomActor
     from torchrl_demo.data.demos import save_demo_set
 
     env = gym.make("FetchStack2-v0")
-    episodes = torch.stack([record_episode(env, _RandomActor(i), seed=i)[0] for i in range(2)])
+    episodes = torch.stack([record_episode(env, RandomActor(i), seed=i)[0] for i in range(2)])
     env.close()
     save_demo_set(store / "stack2_demos", episodes, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
     cfg = _with(custom_config(store), env={"task": "FetchStack2-v0", "reward": "step", "num_envs": 2},
