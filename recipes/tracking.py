@@ -478,7 +478,8 @@ class Tracker(Logger):
         wait, self._wait = self._wait, min(self._wait * 2, self.max_retry_after_s)
         if not self._warned:
             self._warned = True
-            where = getattr(getattr(self, "local", None), "dir", Path(self.log_dir))
+            # before the run directory exists (the store failed while opening): name where it will be
+            where = getattr(getattr(self, "local", None), "dir", None) or f"{Path(self.log_dir)}/<run id>"
             warnings.warn(
                 f"MLflow tracking at {self.tracking_uri} failed while {what} ({type(err).__name__}: {err}); training "
                 f"goes on offline and everything is kept in {where} (metrics.jsonl, tracking.json); the tracker tries "
