@@ -18,7 +18,13 @@ class PointGoalEnv(EnvBase):
     Same entries and conventions as :class:`~torchrl_demo.envs.FetchEnv`: ``observation``
     (position, then time / max_steps), ``achieved_goal`` (position), ``desired_goal``,
     ``is_success``, sparse reward ``SparseGoalReward(threshold)`` and truncation (never
-    termination) after ``max_steps``.
+    termination) after ``max_steps``. Time indices as in TorchRL: the step from ``s_t`` with
+    action ``a_t`` writes ``s_{t+1}`` and ``r_t = r(ag(s_{t+1}), g)`` under ``"next"``.
+
+    Start positions and goals are uniform in ``[-1, 1]^dim``, drawn from the env's own
+    generator (:meth:`set_seed`). Actions are clipped to ``[-1, 1]`` and detached: no gradient
+    flows into the env's state, as with a simulator. Each axis moves at most ``step_size`` per
+    step, so every goal can be reached when ``max_steps >= 2 / step_size``.
     """
 
     def __init__(
@@ -31,8 +37,13 @@ class PointGoalEnv(EnvBase):
         threshold: float = 0.1,
         device: str = "cpu",
     ):
+        for name, value in (("num_envs", num_envs), ("dim", dim), ("max_steps", max_steps)):
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"PointGoalEnv: {name} must be an int >= 1, got {value!r}.")
+        if not step_size > 0:
+            raise ValueError(f"PointGoalEnv: step_size must be > 0, got {step_size!r}.")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.dim, self.max_steps, self.step_size = dim, max_steps, step_size
+        self.dim, self.max_steps, self.step_size = dim, max_steps, float(step_size)
         self.reward_fn = SparseGoalReward(threshold)
         bs = self.batch_size
         self.observation_spec = Composite(
@@ -69,7 +80,9 @@ class PointGoalEnv(EnvBase):
         return TensorDict({**self._obs(), "done": false, "terminated": false.clone(), "truncated": false.clone()}, self.batch_size)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").clamp(-1, 1)
+        # a simulator's state carries no gradient: a policy run outside no_grad must not put the
+        # env (and through it the replay buffer's storage) into its autograd graph
+        action = tensordict.get("action").detach().clamp(-1, 1)
         self._pos = (self._pos + self.step_size * action).clamp(-1, 1)
         self._t = self._t + 1
         obs = self._obs()
