@@ -3,6 +3,7 @@
     python -m demos.collect --task FetchPickAndPlace-v4 --episodes 100 --out demos/data/pick_and_place_100
     python -m demos.collect --task FetchPush-v4 --episodes 100 --out demos/data/push_100 --render 3
     python -m demos.collect --task FetchSlide-v4 --episodes 100 --out demos/data/slide_100 --only-success
+    python -m demos.collect --task FetchStack3-v0 --episodes 100 --out demos/data/stack3_100
 
 Deterministic for a given --seed and quality: attempt i is reset with its own stream of
 SeedSequence(seed) (episode_seed), so sets of different seeds share no episode. Prints the
@@ -13,6 +14,7 @@ or osmesa on a machine without a display).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -22,9 +24,10 @@ import torch
 import tqdm
 from tensordict import TensorDict
 
-from demos.scripted import DEFAULT_QUALITY, Quality, make_demonstrator
+import envs  # noqa: F401  (registers the FetchStack* ids with gymnasium)
+from demos.scripted import DEFAULT_QUALITY, Quality, StackQuality, make_demonstrator
 from torchrl_demo.data.demos import save_demo_set
-from torchrl_demo.envs import FETCH_TASKS
+from torchrl_demo.envs import FETCH_TASKS, STACK_TASKS
 from torchrl_demo.envs.sim_state import get_sim_state
 from torchrl_demo.trainers import SeedTree, save_gif
 
@@ -132,7 +135,7 @@ def collect(
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True, choices=FETCH_TASKS)
+    parser.add_argument("--task", required=True, choices=(*FETCH_TASKS, *STACK_TASKS))
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--out", required=True, help="directory of the demo set")
     parser.add_argument("--seed", type=int, default=0)
@@ -141,15 +144,27 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--hesitation", type=float, default=None, help="probability of pausing per step")
     parser.add_argument("--drop", type=float, default=None, help="probability per step of opening the fingers while carrying")
     parser.add_argument("--gain", type=float, default=None, help="position gain of the controller")
+    # FetchStack* only (StackQuality)
+    parser.add_argument("--grasp-error", type=float, default=None, help="stacking: std (m) of the grasp point's offset")
+    parser.add_argument("--release-height", type=float, default=None, help="stacking: release height (m) per tower level")
+    parser.add_argument("--place-error", type=float, default=None, help="stacking: std (m) of the aim error per tower level")
     parser.add_argument("--only-success", action="store_true", help="keep only successful demos")
     parser.add_argument("--render", type=int, default=0, help="write GIFs of the first N demos")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     base = DEFAULT_QUALITY[args.task]
-    quality = Quality(
-        **{f: getattr(base, f) if getattr(args, f) is None else getattr(args, f) for f in ("action_noise", "hesitation", "drop", "gain")}
-    )
+    # every quality flag given reaches the task's quality; a stacking flag for another task is an error
+    flags = [f.name for f in dataclasses.fields(StackQuality)]  # the common fields, then the stacking ones
+    given = {f: getattr(args, f) for f in flags if getattr(args, f) is not None}
+    ignored = sorted(f for f in given if f not in {f.name for f in dataclasses.fields(base)})
+    if ignored:
+        names = ", ".join("--" + f.replace("_", "-") for f in ignored)
+        parser.error(f"{names}: only for the FetchStack* tasks, not {args.task}.")
+    try:
+        quality = dataclasses.replace(base, **given)
+    except ValueError as err:  # a value out of its range (Quality checks them)
+        parser.error(str(err))
     start = time.perf_counter()
     episodes, stats, videos = collect(
         args.task, args.episodes, quality=quality, seed=args.seed, only_success=args.only_success,

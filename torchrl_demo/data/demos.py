@@ -21,6 +21,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_demo.data.her import HERSampler
+from torchrl_demo.envs.stack_layout import parse_stack_task, stack_n_blocks, stack_obs_dim
 
 __all__ = [
     "FORMAT",
@@ -105,6 +106,7 @@ def save_demo_set(
     # all simulator-state entries or none: a partial set would be silently dropped otherwise
     has_sim_state = any(k in _leaf_keys(episodes) for k in SIM_STATE_KEYS)
     keys = _check_entries(episodes, path, expected_shapes=None, with_sim_state=has_sim_state)
+    _check_task_layout(task, keys, path)
     n_ep, T = episodes.shape
     success = episodes.get(("next", "is_success"))[:, -1]
     metadata = {
@@ -162,13 +164,62 @@ def _check_entries(
     return keys
 
 
+def _stack_blocks(task: str) -> tuple[int, str] | None:
+    try:
+        return parse_stack_task(task)
+    except ValueError:
+        return None
+
+
+def _stack_mismatch(recorded: str, used: str) -> str:
+    """What differs between two stacking tasks, for an error message ('' if not both stacking)."""
+    a, b = _stack_blocks(recorded), _stack_blocks(used)
+    if a is None or b is None:
+        return ""
+    if a[0] != b[0]:
+        return f" (a {a[0]}-block demo set, the task has {b[0]} blocks)"
+    return f" (the same {a[0]} blocks and world, but its recorded rewards are {a[1]} ones)"
+
+
+def _env_block_mismatch(task: str, obs_shape) -> str:
+    """', the env has M blocks' when a stacking set meets a stacking env of another block count."""
+    recorded = _stack_blocks(task)
+    try:
+        n_env = stack_n_blocks(int(obs_shape[-1]))
+    except (ValueError, IndexError):
+        return ""
+    if recorded is None or n_env == recorded[0]:
+        return ""
+    return f" (a {recorded[0]}-block demo set, the env has {n_env} blocks)"
+
+
+def _check_task_layout(task: str, keys: dict[str, Any], where: Path) -> None:
+    """For a stacking task, the per-step shapes its layout fixes (``10 + 15 N`` observations,
+    ``3 N`` goals, 4 actions): a set whose block count does not match its task is refused."""
+    parsed = _stack_blocks(task)
+    if parsed is None:
+        return
+    n = parsed[0]
+    layout = {"observation": [stack_obs_dim(n)], "achieved_goal": [3 * n], "desired_goal": [3 * n], "action": [4]}
+    for key, shape in [*layout.items(), *((f"next.{k}", v) for k, v in layout.items() if k != "action")]:
+        entry = keys.get(key) if isinstance(keys, dict) else None  # malformed metadata is reported later
+        have = entry.get("shape") if isinstance(entry, dict) else None
+        if have is not None and list(have) != shape:
+            raise DemoSetError(
+                f"{where}: entry '{key}' has per-step shape {list(have)}, but {task} ({n} blocks) has {shape}; "
+                "the demo set's block count does not match its task."
+            )
+
+
 def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tuple[TensorDict, dict[str, Any]]:
     """Loads and validates a demo set; returns ``(episodes [num_episodes, T], metadata)``.
 
     Raises :class:`DemoSetError` naming the file, the entry and what was expected for: a missing
-    or unreadable ``metadata.json``, another format, another task than ``task``, missing or
-    truncated data files, counts that disagree with the metadata, missing entries, wrong dtypes or
-    shapes (against the metadata and, if ``env`` is given, the env's specs), NaN/inf values.
+    or unreadable ``metadata.json``, another format, another task than ``task`` (for stacking
+    tasks the message says whether the block count or the reward differs), a stacking set whose
+    shapes do not fit its block count, missing or truncated data files, counts that disagree with
+    the metadata, missing entries, wrong dtypes or shapes (against the metadata and, if ``env`` is
+    given, the env's specs), NaN/inf values.
     Library versions that differ from the recording's give a warning.
     """
     path = Path(path)
@@ -185,7 +236,11 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
     if metadata["format"] != FORMAT:
         raise DemoSetError(f"{meta_file}: format {metadata['format']!r}, expected {FORMAT!r}.")
     if task is not None and metadata["task"] != task:
-        raise DemoSetError(f"{meta_file}: demos of task {metadata['task']!r}, but they are used with {task!r}.")
+        raise DemoSetError(
+            f"{meta_file}: demos of task {metadata['task']!r}, but they are used with {task!r}"
+            f"{_stack_mismatch(metadata['task'], task)}."
+        )
+    _check_task_layout(metadata["task"], metadata["keys"], meta_file)
     for pkg, recorded in metadata["versions"].items():
         installed = _versions().get(pkg)
         if installed is not None and installed != recorded:
@@ -231,7 +286,7 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
             if list(spec[key].shape) != metadata["keys"][key]["shape"]:
                 raise DemoSetError(
                     f"{data_dir}: entry '{key}' has per-step shape {metadata['keys'][key]['shape']}, the env "
-                    f"gives {list(spec[key].shape)}."
+                    f"gives {list(spec[key].shape)}{_env_block_mismatch(metadata['task'], spec['observation'].shape)}."
                 )
         if list(act.shape) != metadata["keys"]["action"]["shape"]:
             raise DemoSetError(

@@ -1,0 +1,99 @@
+"""Render one demonstration of a demo set as a small GIF and/or a PNG strip (for docs).
+
+    MUJOCO_GL=egl python -m demos.render demos/data/stack4_100 --png docs/stack4.png --gif docs/stack4.gif
+
+The frames are the recorded simulator states themselves (``sim_state`` of each step, restored
+with ``set_sim_state``), so the picture is exactly the recorded episode; only the frames drawn
+are rendered. By default the first successful episode of the set is shown (``--episode`` picks
+another). Needs a headless OpenGL on a machine without a display: ``MUJOCO_GL=egl`` (or
+``osmesa``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+# Closer than Fetch's default camera (distance 2.5), looking at the table where the blocks are.
+CAMERA = {"distance": 1.1, "azimuth": 150.0, "elevation": -28.0, "lookat": np.array([1.3, 0.75, 0.52])}
+
+
+def pick_episode(episodes, episode: int | None) -> int:
+    """``episode`` if given (checked), else the first successful episode (else 0)."""
+    n = episodes.shape[0]
+    if episode is not None:
+        if not 0 <= episode < n:
+            raise ValueError(f"--episode {episode}: the set has episodes 0..{n - 1}.")
+        return episode
+    success = (episodes["next", "is_success"][:, -1] > 0).nonzero()
+    return int(success[0, 0]) if len(success) else 0
+
+
+def render_frames(task: str, states: np.ndarray, goals: np.ndarray, *, size: int) -> list[np.ndarray]:
+    """``[len(states), size, size, 3]`` uint8 frames of the given recorded states."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers FetchStack*)
+    from torchrl_demo.envs.sim_state import set_sim_state
+
+    env = gym.make(task, render_mode="rgb_array", width=size, height=size, default_camera_config=CAMERA)
+    env.reset(seed=0)
+    frames = []
+    for state, goal in zip(states, goals):
+        set_sim_state(env, state, goal)
+        frames.append(np.asarray(env.render()).copy())
+    env.close()
+    return frames
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("demo_set", help="directory of a demo set with simulator states")
+    parser.add_argument("--episode", type=int, default=None, help="episode index (default: the first successful one)")
+    parser.add_argument("--gif", default=None, help="write a GIF of the episode here")
+    parser.add_argument("--gif-every", type=int, default=3, help="GIF: every k-th step")
+    parser.add_argument("--gif-size", type=int, default=160, help="GIF: frame width and height in pixels")
+    parser.add_argument("--png", default=None, help="write a PNG strip of the episode here")
+    parser.add_argument("--png-frames", type=int, default=8, help="PNG strip: number of frames, evenly spaced")
+    parser.add_argument("--png-size", type=int, default=200, help="PNG strip: frame width and height in pixels")
+    args = parser.parse_args(argv)
+    if args.gif is None and args.png is None:
+        parser.error("nothing to write: give --gif and/or --png.")
+    for flag in ("gif_every", "gif_size", "png_frames", "png_size"):
+        if getattr(args, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}.")
+    import imageio.v2 as imageio
+
+    from torchrl_demo.data.demos import load_demo_set
+
+    episodes, meta = load_demo_set(args.demo_set)
+    if not meta["has_sim_state"]:
+        parser.error(f"{args.demo_set}: the set has no simulator states to render.")
+    i = pick_episode(episodes, args.episode)
+    ep = episodes[i]
+    # the T + 1 states of the episode: s_0 .. s_{T-1}, then s_T after the last step
+    states = np.concatenate([ep["sim_state"].numpy(), ep["next", "sim_state"][-1:].numpy()])
+    goals = np.concatenate([ep["sim_goal"].numpy(), ep["next", "sim_goal"][-1:].numpy()])
+    written = {"episode": i, "success": bool(ep["next", "is_success"][-1] > 0)}
+    if args.gif:
+        steps = list(range(0, len(states), args.gif_every))
+        steps += [len(states) - 1] if steps[-1] != len(states) - 1 else []
+        frames = render_frames(meta["task"], states[steps], goals[steps], size=args.gif_size)
+        Path(args.gif).parent.mkdir(parents=True, exist_ok=True)
+        imageio.mimsave(args.gif, frames, duration=args.gif_every * 0.04, loop=0)  # real time: 0.04 s per step
+        written["gif"] = (args.gif, Path(args.gif).stat().st_size)
+    if args.png:
+        steps = np.linspace(0, len(states) - 1, args.png_frames).round().astype(int)
+        frames = render_frames(meta["task"], states[steps], goals[steps], size=args.png_size)
+        Path(args.png).parent.mkdir(parents=True, exist_ok=True)
+        imageio.imwrite(args.png, np.concatenate(frames, axis=1))
+        written["png"] = (args.png, Path(args.png).stat().st_size)
+    print(f"{meta['task']}: episode {i} (success {written['success']}): "
+          + ", ".join(f"{p} ({s / 1e3:.0f} kB)" for key in ("gif", "png") if key in written for p, s in [written[key]]))
+    return written
+
+
+if __name__ == "__main__":
+    main()
