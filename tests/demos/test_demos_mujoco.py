@@ -101,7 +101,9 @@ def test_demos_feed_the_normaliser():
     from torchrl_demo.trainers import update_normalizers
 
     demos, _, _ = collect("FetchPush-v4", 2, quality=DEFAULT_QUALITY["FetchPush-v4"], seed=0, progress=False)
-    buffer = make_demo_buffer(demos, fetch_reward_fn("FetchPush-v4"), batch_size=32)
+    # seeded: the normaliser sees a HER sample (100 rows drawn with replacement) of the 100 demo rows
+    buffer = make_demo_buffer(demos, fetch_reward_fn("FetchPush-v4"), batch_size=32,
+                              generator=torch.Generator().manual_seed(0))
     _, actor, _ = make_actor_critic(25, 3, -torch.ones(4), torch.ones(4), hidden=(8,))
     update_normalizers(actor, buffer.sampler, demos.reshape(-1))
     assert int(actor.obs_norm.count) == 100 and int(actor.goal_norm.count) == 100
