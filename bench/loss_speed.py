@@ -83,7 +83,8 @@ def adam(params):
 
 def goal_path(hidden, demo_batch):
     _, actor, critic = networks(hidden, 0)
-    loss = GoalDDPGLoss(actor, critic, gamma=GAMMA, lambda_rl=LAMBDA_RL, lambda_bc=1.0 / demo_batch, q_filter=True)
+    loss = GoalDDPGLoss(actor, critic, gamma=GAMMA, lambda_rl=LAMBDA_RL, lambda_bc=1.0 / demo_batch, q_filter=True,
+                        target_range=value_bounds((-1.0, 0.0), GAMMA))  # clipped, as the TorchRL path
     optims = [adam(actor.net.parameters()), adam(critic.net.parameters())]
     return loss, optims, loss.update_targets
 

@@ -16,6 +16,8 @@ full or partial (a collector's automatic resets of finished copies pass a ``"_re
 the env's own reset, so the episode's time limit counts the usual number of steps from the demo
 state. For worker processes, give each worker its own transform (``make_fetch_env(...,
 demo_reset=...)`` does, with one random stream per worker). Never put it on an evaluation env.
+Put it first (innermost) in a chain of transforms: it rewrites the reset's observation and goals
+after the env's reset, so a transform before it would have seen the pre-restore ones.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ class DemoStateReset(Transform):
         final_goals = np.ascontiguousarray(torch.as_tensor(final_goals, dtype=torch.float64).numpy())
         if states.ndim != 3 or final_goals.ndim != 2 or final_goals.shape[0] != states.shape[0] or states.shape[0] < 1:
             raise ValueError(
-                "DemoStateReset: states must be [num_episodes, T, state_size] and final_goals [num_episodes, goal_dim] "
+                "DemoStateReset: states must be [num_episodes, S, state_size] and final_goals [num_episodes, goal_dim] "
                 f"with the same num_episodes >= 1, got {tuple(states.shape)} and {tuple(final_goals.shape)}."
             )
         if not (np.isfinite(states).all() and np.isfinite(final_goals).all()):

@@ -18,6 +18,7 @@ processes get the registered ``gymnasium.EnvSpec`` (picklable; its entry point i
 from __future__ import annotations
 
 import functools
+import numbers
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -250,6 +251,10 @@ def make_fetch_env(
     if num_envs < 1:
         raise ValueError(f"make_fetch_env: num_envs must be >= 1, got {num_envs}.")
     seeds = None
+    if isinstance(seed, numbers.Integral) and not isinstance(seed, bool):
+        seed = int(seed)  # numpy integers too
+    elif seed is not None and not isinstance(seed, (list, tuple)) and not hasattr(seed, "__len__"):
+        raise TypeError(f"make_fetch_env: seed must be an int or a sequence of num_envs ints, got {type(seed).__name__}.")
     if seed is not None and not isinstance(seed, int):
         seeds = [int(s) for s in seed]
         if len(seeds) != num_envs:
@@ -282,8 +287,9 @@ def _worker_env(task, *, device="cpu", seeds=None, demo_reset=None) -> EnvBase:
 def fetch_reward_fn(task: str) -> SparseGoalReward | StackReward:
     """The goal reward of a task, equal to its env's ``compute_reward``: :class:`SparseGoalReward`
     for gymnasium-robotics' tasks (threshold from the env: 5 cm), :class:`StackReward` (block
-    count, threshold and sparse/step kind from the env) for the stacking tasks."""
-    _check_task(task)
+    count, threshold and sparse/step kind from the env) for the stacking tasks. ``task``: an id or
+    the ``gymnasium.EnvSpec`` of one."""
+    task = _check_task(task)  # the id, also for an EnvSpec
     import gymnasium as gym
 
     register_fetch_envs()

@@ -1,7 +1,11 @@
-"""Networks, the in-network normaliser and exploration."""
+"""Networks (MLP and the attention actor for stacking), the in-network normaliser and exploration."""
+
+from torchrl_demo.modules.attention import BlockAttentionNet
 
 from torchrl_demo.modules.exploration import NOISE_TYPES, GoalExploration
 from torchrl_demo.modules.networks import GoalActor, GoalCritic, make_actor_critic, mlp
 from torchrl_demo.modules.normalizer import RunningNormalizer
 
-__all__ = ["GoalActor", "GoalCritic", "GoalExploration", "NOISE_TYPES", "RunningNormalizer", "make_actor_critic", "mlp"]
+__all__ = [
+    "BlockAttentionNet",
+    "GoalActor", "GoalCritic", "GoalExploration", "NOISE_TYPES", "RunningNormalizer", "make_actor_critic", "mlp"]

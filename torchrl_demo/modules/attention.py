@@ -76,17 +76,17 @@ class BlockAttentionNet(nn.Module):
         goals = x[..., self.obs_dim :].unflatten(-1, (self.n_blocks, GOAL_DIM_PER_BLOCK))
         return gripper, torch.cat([blocks, goals], -1)
 
-    def attention(self, x: torch.Tensor) -> torch.Tensor:
-        """The attention weights over blocks, ``[..., N]`` (they sum to 1)."""
-        gripper, slots = self.slots(x)
+    def _weights(self, gripper: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         context = gripper.unsqueeze(-2).expand(*slots.shape[:-1], gripper.shape[-1])
         return torch.softmax(self.query(torch.cat([context, slots], -1)).squeeze(-1), -1)
 
+    def attention(self, x: torch.Tensor) -> torch.Tensor:
+        """The attention weights over blocks, ``[..., N]`` (they sum to 1)."""
+        return self._weights(*self.slots(x))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         gripper, slots = self.slots(x)
-        context = gripper.unsqueeze(-2).expand(*slots.shape[:-1], gripper.shape[-1])
-        weights = torch.softmax(self.query(torch.cat([context, slots], -1)).squeeze(-1), -1)
-        extracted = (weights.unsqueeze(-1) * slots).sum(-2)
+        extracted = (self._weights(gripper, slots).unsqueeze(-1) * slots).sum(-2)
         return self.policy(torch.cat([gripper, extracted], -1))
 
     def extra_repr(self) -> str:

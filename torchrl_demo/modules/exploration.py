@@ -66,14 +66,20 @@ class GoalExploration(TensorDictModuleBase):
 
     def explore(self, action: torch.Tensor) -> torch.Tensor:
         half = (self.high - self.low) / 2
-        shape, dev, g = action.shape, action.device, self.generator
+        shape, g = action.shape, self.generator
+        # draws on the generator's device (a CPU generator with CUDA actions), then moved to the action's
+        dev = g.device if g is not None else action.device
+
+        def rand(size):
+            return torch.rand(size, device=dev, generator=g).to(action)
+
         if self.noise == "gaussian":
-            noise = torch.randn(shape, device=dev, generator=g) * self.noise_scale
+            noise = torch.randn(shape, device=dev, generator=g).to(action) * self.noise_scale
         else:
-            noise = (torch.rand(shape, device=dev, generator=g) * 2 - 1) * self.noise_scale
+            noise = (rand(shape) * 2 - 1) * self.noise_scale
         action = torch.maximum(torch.minimum(action + noise * half, self.high), self.low)
-        random_action = self.low + torch.rand(shape, device=dev, generator=g) * (self.high - self.low)
-        pick = torch.rand(shape[:-1] + (1,), device=dev, generator=g) < self.random_eps
+        random_action = self.low + rand(shape) * (self.high - self.low)
+        pick = rand(shape[:-1] + (1,)) < self.random_eps
         return torch.where(pick, random_action, action)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -18,7 +18,9 @@ __all__ = ["GoalDDPGLoss"]
 
 
 class GoalDDPGLoss(LossModule):
-    """DDPG loss with target actor and critic, clipped targets and an action L2 penalty.
+    """DDPG loss with target actor and critic, optionally clipped targets (``target_range``) and an action
+    L2 penalty; Q-filtered BC on demo rows unless ``lambda_bc=0`` (the default ``None`` is 1/N_D and
+    needs an ``is_demo`` mask: plain DDPG+HER passes ``lambda_bc=0``).
 
     Critic: ``y = clip(r_t + gamma * (1 - terminated) * Q'(s_{t+1}, g, pi'(s_{t+1}, g)), lo, hi)``
     with ``r_t = r(ag(s_{t+1}), g)`` as stored (or relabelled by HER), ``(lo, hi) = target_range``

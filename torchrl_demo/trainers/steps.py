@@ -133,7 +133,7 @@ def update(
 
 
 @torch.no_grad()
-def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[str, float]:
+def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[str, float | int | list[float]]:
     """Deterministic episodes on ``env`` (batched: ``env.batch_size`` copies per round).
 
     Success is ``is_success`` at the final step, as baselines' ``test/success_rate``;
@@ -275,7 +275,7 @@ def find_training_state(directory: str | Path, *, with_buffer: bool = True) -> P
         if (state / "checkpoint.pt").exists() and (not with_buffer or (state / "buffer").exists()):
             return state
     raise FileNotFoundError(
-        f"load_training_state: no resumable state in {directory} (expected {directory / 'state'} with "
+        f"no resumable training state in {directory} (expected {directory / 'state'} with "
         "checkpoint.pt and buffer/, written by save_training_state)."
     )
 
