@@ -190,8 +190,9 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
     ]
     for task in tasks:
         lines += ["", f"## {task}", "",
-                  "| method | seeds | final (re-evaluated) | best.pt (re-evaluated) | steps to 0.5 / 0.8 / 0.9 | best epoch (noisy) |",
-                  "|---|---|---|---|---|---|"]
+                  "| method | seeds | env steps | final (re-evaluated) | best.pt (re-evaluated) | steps to 0.5 / 0.8 / 0.9 "
+                  "| best epoch (noisy) |",
+                  "|---|---|---|---|---|---|---|"]
         sizes = {m: sorted({n for r in runs.get((m, task), []) for n in r["eval_episodes"]}) for m in methods}
         for method in methods:
             rs = runs.get((method, task), [])
@@ -205,7 +206,10 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
                 steps = f"offline, 0 env steps; best of {sweep} configs{note}"
             else:
                 steps = _steps_cell(rs, smooth_episodes)
-            lines.append(f"| {method} | {len(rs)} | {_headline(rs, 'final')} | {_headline(rs, 'best')} | {steps} | {noisy:.2f} |")
+            # the budget each method had (a table mixing budgets says so here)
+            budget = "0" if all(r["offline"] for r in rs) else f"{statistics.median(r['steps'][-1] for r in rs):,.0f}"
+            lines.append(f"| {method} | {len(rs)} | {budget} | {_headline(rs, 'final')} | {_headline(rs, 'best')} | {steps} "
+                         f"| {noisy:.2f} |")
         varied = {m: s for m, s in sizes.items() if s}
         if len({tuple(s) for s in varied.values()}) > 1:
             lines += ["", "Per-epoch evaluation sizes differ between methods ("

@@ -67,7 +67,7 @@ def test_fixed_task_sets_are_paired_and_disjoint(tmp_path):
     logged = client.get_metric_history(r.info.run_id, "reeval/final/success_rate")
     assert len(logged) == 1 and logged[0].step == 1234
     assert [m.value for m in client.get_metric_history(r.info.run_id, "reeval/final/episodes")] == [20]
-    assert "| her | 1 | **" in (tmp_path / "report" / "report.md").read_text()  # re-evaluated, not n/a
+    assert "| her | 1 | 1,234 | **" in (tmp_path / "report" / "report.md").read_text()  # re-evaluated, not n/a
     # by run id, several at once; logged under reselect/ for the selection tasks
     out = evaluate_main(["--run", r.info.run_id, "--out-dir", str(tmp_path / "runs"), "--episodes", "8",
                          "--num-envs", "4", "--tasks", "select", "--log-to-run", "--tracking-uri", uri])

@@ -49,10 +49,11 @@ def test_report_tables_are_reevaluated_finals_with_intervals(tmp_path):
     lo, hi = map(float, re.search(r"\*\*0\.90\*\* \[(\d\.\d+), (\d\.\d+)\] \(200\+ ep\)", ours).groups())
     assert lo < 0.90 < hi and hi - lo < 0.3
     assert "**0.93**" in ours  # best.pt separately
+    assert ours.startswith("| ours | 3 | 10,000 |")  # the median budget: 10 evaluations of 1,000 steps
     # smoothed over >= 50 episodes (5 epochs of 10): the lucky 0.9 at 2,000 does not count; seed 2 never gets there
     assert "| 2/3 / 2/3 / 2/3 |" in ours
     assert ours.endswith("| 0.90 |")  # best noisy epoch, median of 0.9, 0.9, 1.0
-    assert "| her | 1 | n/a | n/a |" in text  # the 'other' group is left out; no fallback to noisy numbers
+    assert "| her | 1 | 3,000 | n/a | n/a |" in text  # the 'other' group is left out; no fallback to noisy numbers
     bc = row(text, "bc")
     assert "**0.40**" in bc and "best of 3 configs" in bc  # the selection-set choice, not the reported max 0.90
     assert text.count("| bc | FetchPush-v4 |") == 1
