@@ -82,7 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
         steps += [len(states) - 1] if steps[-1] != len(states) - 1 else []
         frames = render_frames(meta["task"], states[steps], goals[steps], size=args.gif_size)
         Path(args.gif).parent.mkdir(parents=True, exist_ok=True)
-        imageio.mimsave(args.gif, frames, duration=args.gif_every * 0.04, loop=0)  # real time: 0.04 s per step
+        # real time: 40 ms per env step (imageio's pillow GIF writer takes milliseconds)
+        imageio.mimsave(args.gif, frames, duration=args.gif_every * 40, loop=0)
         written["gif"] = (args.gif, Path(args.gif).stat().st_size)
     if args.png:
         steps = np.linspace(0, len(states) - 1, args.png_frames).round().astype(int)

@@ -13,8 +13,10 @@ Reads every finished run that has ``method`` and ``task`` tags, and writes to ``
   * **best.pt**: the same for the checkpoint of each run's best epoch, labelled separately (the
     choice of that epoch used the run's noisy per-epoch evaluations);
   * **steps to 0.5 / 0.8 / 0.9**: median over seeds of the first env step where the *smoothed*
-    per-epoch evaluation curve (pooled over at least ``--smooth-episodes`` episodes, the same for
-    every method whatever its evaluation size) reaches the threshold, with how many seeds did;
+    per-epoch evaluation curve (pooled over at least ``--smooth-episodes`` episodes, the same evidence
+    for every method) reaches the threshold, with how many seeds did; the step is the end of the
+    pooling window, so the earliest reportable step depends on the evaluation size: compare methods
+    with equal per-epoch evaluation sizes (the table says when they differ);
   * **best epoch (noisy)**: the median of each run's best per-epoch evaluation, kept for
     reference, not the headline.
   ``--evaluate-missing`` re-evaluates the final/best checkpoints of runs that have no
@@ -54,18 +56,22 @@ KEY = "eval/success_rate"
 THRESHOLDS = (0.5, 0.8, 0.9)
 
 
-def _latest(client, run_id: str, key: str) -> float | None:
-    history = client.get_metric_history(run_id, key)
-    return max(history, key=lambda m: (m.step, m.timestamp)).value if history else None
+def _at(client, run_id: str, key: str, step: int) -> float | None:
+    """The latest value of ``key`` logged at ``step`` (None if there is none)."""
+    history = [m for m in client.get_metric_history(run_id, key) if m.step == step]
+    return max(history, key=lambda m: m.timestamp).value if history else None
 
 
-def _reevals(client, run_id: str) -> dict:
-    """``{"final": (rate, episodes), "best": ..., "select_final": ...}`` of the re-evaluations logged."""
+def _reevals(client, run_id: str, final_step: int, best_step: int) -> dict:
+    """``{"final": (rate, episodes), "best": ..., "select_final": ...}`` of the re-evaluations of the
+    run's *current* checkpoints: ``recipes.evaluate`` logs at the checkpoint's step, so a re-evaluation
+    made mid-training or before a resume (another step) does not count, and ``--evaluate-missing``
+    redoes it. ``final_step``: the run's last evaluation; ``best_step``: its first best one (best.pt)."""
     out = {}
-    for prefix, name, label in (("reeval", "final", "final"), ("reeval", "best", "best"),
-                                ("reselect", "final", "select_final")):
-        rate = _latest(client, run_id, f"{prefix}/{name}/success_rate")
-        episodes = _latest(client, run_id, f"{prefix}/{name}/episodes")
+    for prefix, name, label, step in (("reeval", "final", "final", final_step), ("reeval", "best", "best", best_step),
+                                      ("reselect", "final", "select_final", final_step)):
+        rate = _at(client, run_id, f"{prefix}/{name}/success_rate", step)
+        episodes = _at(client, run_id, f"{prefix}/{name}/episodes", step)
         if rate is not None and episodes:
             out[label] = (rate, int(episodes))
     return out
@@ -85,13 +91,15 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         if not history:
             continue
         sizes = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "eval/episodes")}
+        values = [m.value for m in history]
+        best_step = history[values.index(max(values))].step  # best.pt: saved when an epoch beat every earlier one
         out[(tags["method"], tags["task"])].append(
             {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
              "offline": run.data.params.get("train.collect") == "False",
              "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
              "steps": [m.step for m in history], "values": [m.value for m in history],
              "eval_episodes": [int(sizes.get(m.step, 0)) for m in history],
-             "reeval": _reevals(client, run.info.run_id)}
+             "reeval": _reevals(client, run.info.run_id, history[-1].step, best_step)}
         )
     return {key: _choose_offline_per_seed(rs) for key, rs in out.items()}
 

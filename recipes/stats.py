@@ -31,9 +31,12 @@ def bootstrap_median_interval(
 ) -> tuple[float, float]:
     """Interval of the median over seeds of per-seed success rates, by a two-level bootstrap.
 
-    Each resample draws the seeds with replacement, then each drawn seed's episodes with
-    replacement (a binomial draw of its ``episodes`` around its rate), and takes the median of the
-    resampled rates. Seeded: the same inputs give the same interval.
+    Each resample draws the seeds with replacement, then each drawn seed's success rate from its
+    Jeffreys posterior ``Beta(k + 1/2, n - k + 1/2)`` (``k`` successes in ``n = episodes``; unlike a
+    binomial redraw around ``k / n`` it does not collapse to a point when a seed succeeded on all or
+    none of its episodes), and takes the median of the resampled rates. With few seeds (2-3) the
+    interval reflects those seeds' spread and their episode noise; it cannot say how far another
+    seed would fall. Seeded: the same inputs give the same interval.
     """
     if not rates or len(rates) != len(episodes):
         raise ValueError(f"bootstrap_median_interval: need one episode count per rate, got {rates}, {episodes}.")
@@ -42,7 +45,8 @@ def bootstrap_median_interval(
         raise ValueError(f"bootstrap_median_interval: rates must be in [0, 1] and episodes > 0, got {rates}, {episodes}.")
     rng = np.random.default_rng(seed)
     pick = rng.integers(0, len(p), size=(resamples, len(p)))
-    resampled = rng.binomial(n[pick], p[pick]) / n[pick]
+    k = np.rint(p * n)
+    resampled = rng.beta(k[pick] + 0.5, n[pick] - k[pick] + 0.5)
     medians = np.median(resampled, axis=1)
     lo, hi = np.quantile(medians, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)

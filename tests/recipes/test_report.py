@@ -18,10 +18,13 @@ def log_run(method, task, seed, values, *, group="g", offline=False, episodes=10
         for i, v in enumerate(values):
             mlflow.log_metric("eval/success_rate", v, step=(i + 1) * 1000)
             mlflow.log_metric("eval/episodes", episodes, step=(i + 1) * 1000)
-        for prefix, name, result in (("reeval", "final", final), ("reeval", "best", best), ("reselect", "final", select)):
+        # as recipes.evaluate logs them: at the step of the checkpoint (best.pt: the first best epoch)
+        best_step = (values.index(max(values)) + 1) * 1000
+        for prefix, name, result, step in (("reeval", "final", final, len(values) * 1000), ("reeval", "best", best, best_step),
+                                           ("reselect", "final", select, len(values) * 1000)):
             if result is not None:
-                mlflow.log_metric(f"{prefix}/{name}/success_rate", result[0], step=len(values) * 1000)
-                mlflow.log_metric(f"{prefix}/{name}/episodes", result[1], step=len(values) * 1000)
+                mlflow.log_metric(f"{prefix}/{name}/success_rate", result[0], step=step)
+                mlflow.log_metric(f"{prefix}/{name}/episodes", result[1], step=step)
     return run.info.run_id
 
 
@@ -38,6 +41,13 @@ def test_report_tables_are_reevaluated_finals_with_intervals(tmp_path):
     log_run("ours", "FetchPush-v4", 1, noisy, final=(0.95, 200), best=(0.95, 200))
     log_run("ours", "FetchPush-v4", 2, [0.0, 1.0, 0.2], final=(0.80, 200), best=(0.30, 200))  # ended early
     log_run("her", "FetchPush-v4", 0, [0.0, 0.1, 0.2])  # never re-evaluated: n/a, not the noisy 0.2
+    # re-evaluated after epoch 2, then trained on (resumed): that number is not its final policy's
+    stale = log_run("no_bc", "FetchPush-v4", 0, [0.0, 0.1])
+    with mlflow.start_run(run_id=stale):
+        mlflow.log_metric("reeval/final/success_rate", 0.7, step=2000)
+        mlflow.log_metric("reeval/final/episodes", 200, step=2000)
+        mlflow.log_metric("eval/success_rate", 0.3, step=3000)
+        mlflow.log_metric("eval/episodes", 10, step=3000)
     log_run("her", "FetchPush-v4", 1, [0.0, 0.0, 0.9], group="other", final=(1.0, 200))
     # a BC sweep of three configs on seed 0: chosen on the selection tasks (0.7), reported on the eval tasks
     log_run("bc", "FetchPush-v4", 0, [0.3, 0.9], offline=True, final=(0.90, 200), select=(0.50, 200))
@@ -54,6 +64,7 @@ def test_report_tables_are_reevaluated_finals_with_intervals(tmp_path):
     assert "| 2/3 / 2/3 / 2/3 |" in ours
     assert ours.endswith("| 0.90 |")  # best noisy epoch, median of 0.9, 0.9, 1.0
     assert "| her | 1 | 3,000 | n/a | n/a |" in text  # the 'other' group is left out; no fallback to noisy numbers
+    assert "| no_bc | 1 | 3,000 | n/a |" in text  # a stale re-evaluation is not a final
     bc = row(text, "bc")
     assert "**0.40**" in bc and "best of 3 configs" in bc  # the selection-set choice, not the reported max 0.90
     assert text.count("| bc | FetchPush-v4 |") == 1
@@ -96,7 +107,9 @@ def test_intervals():
     assert few == bootstrap_median_interval([0.8, 0.9, 0.85], [20, 20, 20])  # seeded
     assert few[0] < many[0] <= 0.85 <= many[1] < few[1]  # wider with fewer episodes
     assert many[0] >= 0.8 - 0.03 and many[1] <= 0.9 + 0.03  # with many episodes: the seeds' spread
-    assert bootstrap_median_interval([1.0, 1.0], [200, 200]) == (1.0, 1.0)
+    # all episodes successful: not a point interval (a binomial redraw around 1.0 would give (1, 1))
+    lo, hi = bootstrap_median_interval([1.0, 1.0], [200, 200])
+    assert 0.98 < lo < 1.0 and hi > 0.997
     with pytest.raises(ValueError, match="one episode count per rate"):
         bootstrap_median_interval([0.5], [10, 10])
 

@@ -178,7 +178,7 @@ def save_gif(frames: list, path: str | Path, fps: int = 25) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, frames, duration=1 / fps)
+    imageio.mimsave(path, frames, duration=1000 / fps)  # imageio's pillow GIF writer takes milliseconds
     return path
 
 
