@@ -275,7 +275,7 @@ def find_training_state(directory: str | Path, *, with_buffer: bool = True) -> P
         if (state / "checkpoint.pt").exists() and (not with_buffer or (state / "buffer").exists()):
             return state
     raise FileNotFoundError(
-        f"no resumable training state in {directory} (expected {directory / 'state'} with "
+        f"no resumable state in {directory} (expected {directory / 'state'} with "
         "checkpoint.pt and buffer/, written by save_training_state)."
     )
 
