@@ -27,19 +27,9 @@ import time
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.modules import ValueOperator
-from torchrl.objectives import DDPGLoss, SoftUpdate
 
 from torchrl_demo.modules import make_actor_critic
-from torchrl_demo.objectives import (
-    ActionL2Loss,
-    ClippedTD0Estimator,
-    CombinedLoss,
-    GoalDDPGLoss,
-    QFilteredBCLoss,
-    tie_target_buffers,
-    value_bounds,
-)
+from torchrl_demo.objectives import GoalDDPGLoss, torchrl_method_loss, value_bounds
 
 OBS, GOAL, ACT = 25, 3, 4
 GAMMA, LAMBDA_RL, TAU = 0.98, 1e-3, 0.05
@@ -91,16 +81,10 @@ def goal_path(hidden, demo_batch):
 
 def torchrl_path(hidden, demo_batch):
     policy, actor, critic = networks(hidden, 0)
-    value = ValueOperator(critic, in_keys=["observation", "desired_goal", "action"])
-    ddpg = tie_target_buffers(DDPGLoss(policy, value, delay_actor=True, delay_value=True))
-    ddpg.make_value_estimator(
-        ClippedTD0Estimator, gamma=GAMMA, value_network=ddpg.actor_critic, target_range=value_bounds((-1.0, 0.0), GAMMA)
+    loss, _, updater = torchrl_method_loss(
+        policy, critic, action_low=-torch.ones(ACT), action_high=torch.ones(ACT), gamma=GAMMA,
+        target_range=value_bounds((-1.0, 0.0), GAMMA), lambda_rl=LAMBDA_RL, tau=TAU,
     )
-    loss = CombinedLoss(
-        [ddpg, ActionL2Loss(policy, low=-torch.ones(ACT), high=torch.ones(ACT)), QFilteredBCLoss.from_loss_module(ddpg)],
-        weights={"loss_actor": LAMBDA_RL, "loss_action_l2": LAMBDA_RL},
-    )
-    updater = SoftUpdate(ddpg, tau=TAU)
     optims = [adam(actor.net.parameters()), adam(critic.net.parameters())]
     return loss, optims, updater.step
 

@@ -15,6 +15,7 @@ from torchrl_demo.objectives import (
     GoalDDPGLoss,
     QFilteredBCLoss,
     tie_target_buffers,
+    torchrl_method_loss,
     value_bounds,
 )
 
@@ -53,15 +54,9 @@ def batch(seed, n=24, n_demo=10):
 
 
 def torchrl_method(policy, critic, *, target_range, lambda_rl=LAMBDA_RL, action_l2=ACTION_L2):
-    """The method as docs/guide.md composes it from TorchRL's DDPGLoss."""
-    value = ValueOperator(critic, in_keys=["observation", "desired_goal", "action"])
-    ddpg = tie_target_buffers(DDPGLoss(policy, value, delay_actor=True, delay_value=True))
-    ddpg.make_value_estimator(ClippedTD0Estimator, gamma=GAMMA, value_network=ddpg.actor_critic, target_range=target_range)
-    loss = CombinedLoss(
-        [ddpg, ActionL2Loss(policy, low=LOW, high=HIGH, weight=action_l2), QFilteredBCLoss.from_loss_module(ddpg)],
-        weights={"loss_actor": lambda_rl, "loss_action_l2": lambda_rl},
-    )
-    return loss, ddpg, SoftUpdate(ddpg, tau=1 - POLYAK)
+    """The method as docs/guide.md composes it from TorchRL's DDPGLoss (the library's factory)."""
+    return torchrl_method_loss(policy, critic, action_low=LOW, action_high=HIGH, gamma=GAMMA, target_range=target_range,
+                               lambda_rl=lambda_rl, action_l2=action_l2, tau=1 - POLYAK)
 
 
 def adam(actor, critic):

@@ -23,7 +23,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-__all__ = ["ActionL2Loss", "CombinedLoss", "tie_target_buffers"]
+__all__ = ["ActionL2Loss", "CombinedLoss", "tie_target_buffers", "torchrl_method_loss"]
 
 
 class ActionL2Loss(LossModule):
@@ -155,3 +155,46 @@ def tie_target_buffers(loss: LossModule) -> LossModule:
     if not tied:
         raise ValueError(f"tie_target_buffers: {type(loss).__name__} has no target parameters holding buffers.")
     return loss
+
+
+def torchrl_method_loss(
+    policy,
+    critic,
+    *,
+    action_low,
+    action_high,
+    gamma: float = 0.98,
+    target_range: tuple[float, float] | None = None,
+    lambda_rl: float = 1e-3,
+    action_l2: float = 1.0,
+    tau: float = 0.05,
+    **bc_kwargs,
+):
+    """The paper's method on TorchRL's own ``DDPGLoss`` (the composition docs/guide.md spells out):
+    ``DDPGLoss(delay_actor=True, delay_value=True)`` with tied target buffers, a
+    :class:`~torchrl_demo.objectives.ClippedTD0Estimator` (``gamma``, ``target_range``), the action
+    penalty and :class:`~torchrl_demo.objectives.QFilteredBCLoss` (``bc_kwargs``), weighted by
+    :class:`CombinedLoss` (``lambda_rl`` on the RL actor terms).
+
+    Args:
+        policy: the actor as a ``TensorDictModule`` writing ``action``.
+        critic: a module ``(observation, desired_goal, action) -> Q``, wrapped in a ``ValueOperator``.
+
+    Returns:
+        ``(loss, ddpg, updater)``: the combined loss, its ``DDPGLoss`` and a ``SoftUpdate(ddpg, tau=tau)``.
+    """
+    from torchrl.modules import ValueOperator
+    from torchrl.objectives import DDPGLoss, SoftUpdate
+
+    from torchrl_demo.objectives.bc import QFilteredBCLoss
+    from torchrl_demo.objectives.targets import ClippedTD0Estimator
+
+    value = ValueOperator(critic, in_keys=["observation", "desired_goal", "action"])
+    ddpg = tie_target_buffers(DDPGLoss(policy, value, delay_actor=True, delay_value=True))
+    ddpg.make_value_estimator(ClippedTD0Estimator, gamma=gamma, value_network=ddpg.actor_critic, target_range=target_range)
+    loss = CombinedLoss(
+        [ddpg, ActionL2Loss(policy, low=action_low, high=action_high, weight=action_l2),
+         QFilteredBCLoss.from_loss_module(ddpg, **bc_kwargs)],
+        weights={"loss_actor": lambda_rl, "loss_action_l2": lambda_rl},
+    )
+    return loss, ddpg, SoftUpdate(ddpg, tau=tau)
