@@ -27,7 +27,7 @@ if [ ! -x "$VENV/bin/python" ] || [ ! -f "$stamp" ] || [ pyproject.toml -nt "$st
   echo "run.sh: setting up $VENV with $py (pinned versions from constraints.txt)" >&2
   "$py" -m venv "$VENV"
   "$VENV/bin/python" -m pip install --quiet --upgrade pip
-  "$VENV/bin/python" -m pip install --quiet -c constraints.txt -e ".[test,bench,minari]"
+  "$VENV/bin/python" -m pip install --quiet -c constraints.txt -e ".[test,bench,minari,ray]"
   touch "$stamp"
 fi
 
