@@ -90,25 +90,29 @@ def ray_init_config(address: str | None, *, num_cpus: int, log_to_driver: bool =
 
 
 def worker_env_fns(
-    task: str, *, seeds: SeedTree, num_workers: int, num_envs: int, segment: int = 0, **env_kwargs
+    task: str, *, seeds: SeedTree, num_workers: int, num_envs: int, segment: int = 0, demo_reset=None, **env_kwargs
 ) -> list[Callable[[], EnvBase]]:
     """One picklable env constructor per worker: ``make_fetch_env(task, num_envs=num_envs, ...)``
     whose copies are seeded with the streams ``("train_env", segment, w * num_envs + i)``.
 
     The copy ranges of the workers are disjoint, so no two envs of the run share a stream; with one
-    worker they are the in-process collector's (copies ``0 .. num_envs - 1``)."""
+    worker they are the in-process collector's (copies ``0 .. num_envs - 1``). A ``demo_reset``
+    (:class:`~torchrl_demo.envs.DemoStateReset`) reaches worker ``w`` as ``demo_reset.for_worker(w)``,
+    its own stream of reset choices. Other keyword arguments go to ``make_fetch_env`` as they are."""
     if num_workers < 1 or num_envs < 1:
         raise ValueError(f"worker_env_fns: num_workers and num_envs must be >= 1, got {num_workers}, {num_envs}.")
     streams = seeds.env_seeds("train_env", num_workers * num_envs, segment)
     return [
-        functools.partial(make_fetch_env, task, num_envs=num_envs, seed=streams[w * num_envs : (w + 1) * num_envs],
-                          **env_kwargs)
+        functools.partial(
+            make_fetch_env, task, num_envs=num_envs, seed=streams[w * num_envs : (w + 1) * num_envs],
+            demo_reset=None if demo_reset is None else demo_reset.for_worker(w), **env_kwargs,
+        )
         for w in range(num_workers)
     ]
 
 
 def worker_explore_seeds(seeds: SeedTree, num_workers: int, segment: int = 0) -> list[int]:
-    """One exploration seed per worker: the streams ``("explore", segment, w)`` (worker 0 draws the
+    """One exploration seed per worker: the streams ``("explore", segment, w)`` (worker 0 gets the
     in-process run's stream, ``SeedTree.generator("explore", segment)``)."""
     return [seeds.int_seed("explore", segment, w) for w in range(num_workers)]
 

@@ -195,6 +195,16 @@ def test_worker_env_seeds_are_disjoint_copy_ranges():
     assert worker_explore_seeds(seeds, 2, 4) == [seeds.int_seed("explore", 4, 0), seeds.int_seed("explore", 4, 1)]
 
 
+def test_each_worker_gets_its_own_demo_reset_stream():
+    from torchrl_demo.envs import DemoStateReset
+
+    reset = DemoStateReset(torch.zeros(2, 3, 4), torch.zeros(2, 3), p=0.5, task=TASK, seed=9)
+    fns = worker_env_fns(TASK, seeds=SeedTree(0), num_workers=2, num_envs=1, demo_reset=reset)
+    given = [fn.keywords["demo_reset"] for fn in fns]
+    assert [d.seed for d in given] == [reset.for_worker(0).seed, reset.for_worker(1).seed]
+    assert given[0].seed != given[1].seed and reset.seed not in (given[0].seed, given[1].seed)
+
+
 @pytest.mark.parametrize("address", ["auto", "10.0.0.1:6379", "ray://head.local:10001"])
 def test_cluster_addresses(address):
     assert ray_init_config(address, num_cpus=3) == {"address": address, "log_to_driver": False}
