@@ -153,7 +153,9 @@ def make_ray_collector(
     Keyword Args:
         frames_per_batch: env steps per batch, over all workers; a multiple of
             ``num_workers * episode_frames``.
-        total_frames: env steps after which the iterator stops (``-1``: never).
+        total_frames: env steps after which the iterator stops (> 0: torchrl 0.15's
+            ``RayCollector`` yields nothing for the ``-1`` its docstring calls "run indefinitely",
+            its loop runs while ``collected_frames < total_frames``).
         num_workers: Ray actors, one per ``create_env_fn``.
         episode_frames: env steps of one round of whole episodes of one worker's env: its batch
             size times the episode length (``n_envs * 50`` on Fetch).
@@ -187,6 +189,8 @@ def make_ray_collector(
             f"make_ray_collector: frames_per_batch={frames_per_batch} must be a positive multiple of num_workers x "
             f"episode_frames = {num_workers} x {episode_frames}, so that every worker returns whole episodes."
         )
+    if total_frames < 1:
+        raise ValueError(f"make_ray_collector: total_frames must be >= 1, got {total_frames}.")
     if num_cpus_per_worker < 1 or torch_threads < 1:
         raise ValueError(
             f"make_ray_collector: num_cpus_per_worker and torch_threads must be >= 1, got {num_cpus_per_worker}, "

@@ -168,14 +168,14 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
     assert sample.shape == (64,) and bool(torch.isfinite(sample["next", "reward"]).all())
 
 
-def test_one_stream_per_worker_is_required():
-    """A generator pickled to every worker would draw the same noise on all of them: refused."""
+def test_bad_settings_are_refused_before_ray_starts():
+    """Among them a generator pickled to every worker, which would draw the same noise on all of them."""
     seeds = SeedTree(0)
     probe = make_fetch_env(TASK, num_envs=1)
     policy, _ = _explore_policy(probe, seeds)
     probe.close()
     fns = worker_env_fns(TASK, seeds=seeds, num_workers=2, num_envs=1)
-    kwargs = dict(frames_per_batch=2 * T, total_frames=-1, num_workers=2, episode_frames=T)
+    kwargs = dict(frames_per_batch=2 * T, total_frames=4 * T, num_workers=2, episode_frames=T)
     with pytest.raises(ValueError, match="explore_seeds"):
         make_ray_collector(fns, policy, **kwargs)
     with pytest.raises(ValueError, match="one per worker"):
@@ -184,6 +184,8 @@ def test_one_stream_per_worker_is_required():
         make_ray_collector(fns, policy, **{**kwargs, "frames_per_batch": 3 * T}, explore_seeds=[1, 2])
     with pytest.raises(ValueError, match="3 explore_seeds for num_workers=2"):
         make_ray_collector(fns, policy, **kwargs, explore_seeds=[1, 2, 3])
+    with pytest.raises(ValueError, match="total_frames must be >= 1"):  # RayCollector would yield nothing
+        make_ray_collector(fns, policy, **{**kwargs, "total_frames": -1}, explore_seeds=[1, 2])
     assert not ray.is_initialized()  # every refusal came before Ray was started
 
 
