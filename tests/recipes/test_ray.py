@@ -11,8 +11,9 @@ slow part). Its batches are checked against two references that share no code wi
   constructor with a copy of the learner's policy whose generator has the worker's exploration
   seed, given the learner's new weights at the same points: equal actions mean the worker drew
   its own noise and acted with the learner's weights AND normaliser statistics after every
-  ``update_policy_weights_()`` (each change is checked to move the actions, so a stale copy
-  could not pass).
+  ``update_policy_weights_()``: after a change of the normaliser statistics alone, then after a
+  training cycle of the recipe's steps (each change is checked to move the actions, so a stale
+  copy could not pass).
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.fetch import register_fetch_envs
 from torchrl_demo.modules import GoalExploration, make_actor_critic
-from torchrl_demo.trainers import SeedTree, split_episodes, update_normalizers
+from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
+from torchrl_demo.trainers import DDPGOptimizers, SeedTree, split_episodes, update, update_normalizers
 
 pytestmark = pytest.mark.mujoco
 
@@ -51,11 +53,11 @@ def ray_down():
 
 def _explore_policy(env, seeds: SeedTree):
     obs, act = env.observation_spec_unbatched, env.action_spec_unbatched
-    policy, actor, _ = make_actor_critic(
+    policy, actor, critic = make_actor_critic(
         obs["observation"].shape[-1], obs["desired_goal"].shape[-1], act.space.low, act.space.high, hidden=(32, 32)
     )
     exploration = GoalExploration(act.space.low, act.space.high, random_eps=0.3, generator=seeds.generator("explore"))
-    return TensorDictSequential(policy, exploration), actor
+    return TensorDictSequential(policy, exploration), actor, critic
 
 
 def _identities(first_rows) -> list[tuple[float, ...]]:
@@ -79,15 +81,13 @@ def _expected_identities(seeds: list[int], episodes: int) -> list[tuple[float, .
     return out
 
 
-def _learner_step(actor, batch_index: int, episodes, sampler, gen: torch.Generator) -> None:
-    """What the learner changes between batches: the normaliser statistics only (after batch 0, as
-    the recipe's update_normalizers does), then the weights only (after batch 1)."""
-    if batch_index == 0:
-        update_normalizers(actor, sampler, episodes)
-    elif batch_index == 1:
-        with torch.no_grad():
-            for p in actor.net.parameters():
-                p.add_(0.3 * torch.randn(p.shape, generator=gen))
+def _learner_step(cycle: int, episodes, sampler, loss, optim, buffer) -> None:
+    """What the learner changes between batches: after batch 0 the normaliser statistics only (as
+    the recipe's update_normalizers does), after batch 1 a training cycle of the recipe (the
+    normalisers, then gradient steps on HER batches of the buffer and a target update)."""
+    update_normalizers(loss.actor, sampler, episodes)
+    if cycle >= 1:
+        update(loss, optim, buffer, 10)
 
 
 def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
@@ -96,7 +96,7 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
     env_fns = worker_env_fns(TASK, seeds=seeds, num_workers=WORKERS, num_envs=N_ENVS)
     explore_seeds = worker_explore_seeds(seeds, WORKERS)
     probe = make_fetch_env(TASK, num_envs=N_ENVS)
-    learner_policy, actor = _explore_policy(probe, seeds)
+    learner_policy, actor, critic = _explore_policy(probe, seeds)
     probe.close()
     # each worker's in-process reference, built before the learner's policy changes
     references = []
@@ -107,7 +107,10 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
         # seeded after the collector is built (its construction runs the policy once), as make_ray_collector does
         ref_policy[1].generator = torch.Generator().manual_seed(explore_seeds[w])
         references.append((ref_policy, ref))
-    sampler = HERSampler(fetch_reward_fn(TASK), strategy="future", k=4)
+    reward_fn = fetch_reward_fn(TASK)
+    loss = GoalDDPGLoss(actor, critic, gamma=0.98, target_range=value_bounds(reward_fn.reward_range, 0.98), lambda_bc=0.0)
+    optim = DDPGOptimizers.adam(loss, actor_lr=1e-2, critic_lr=1e-2)  # large steps: 10 of them move the actions
+    sampler = HERSampler(reward_fn, strategy="future", k=4)
     buffer = TensorDictReplayBuffer(storage=PackedTensorStorage(10_000), sampler=sampler, batch_size=64,
                                     generator=torch.Generator().manual_seed(0))
 
@@ -118,7 +121,6 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
     assert ray.is_initialized() and ray.cluster_resources().get("CPU") == WORKERS + 1
     assert len(ray.nodes()) == 1  # a head of its own on this machine, not a cluster found elsewhere
     ref_iters = [iter(c) for _, c in references]
-    gen = torch.Generator().manual_seed(1)
     batches = []
     try:
         for k, batch in enumerate(collector):
@@ -131,11 +133,11 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
                 for key in ("observation", "desired_goal", "action", ("next", "observation"), ("next", "reward")):
                     torch.testing.assert_close(batch[w][key], ref[key], msg=f"worker {w}, batch {k}, {key}")
             if k < BATCHES - 1:
-                obs = episodes.select("observation", "desired_goal")
+                inputs = (episodes["observation"], episodes["desired_goal"])
                 old_actor = copy.deepcopy(actor)
-                _learner_step(actor, k, episodes, sampler, gen)
+                _learner_step(k, episodes, sampler, loss, optim, buffer)
                 with torch.no_grad():
-                    moved = actor(obs["observation"], obs["desired_goal"]) - old_actor(obs["observation"], obs["desired_goal"])
+                    moved = actor(*inputs) - old_actor(*inputs)
                 assert moved.abs().max() > 1e-2, "the learner's change must move the actions (else a stale worker passes)"
                 for ref_policy, _ in references:  # the reference gets the learner's new state, its generator goes on
                     ref_policy.load_state_dict(learner_policy.state_dict())
@@ -154,9 +156,7 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
     assert bool(rows[T - 1 :: T]["next", "done"].all()) and int(rows["next", "done"].sum()) == WORKERS * N_ENVS * BATCHES
     episode_goals = rows["desired_goal"].reshape(-1, T, 3)
     assert bool((episode_goals == episode_goals[:, :1]).all())  # each block of T rows is one episode
-    per_worker = [
-        _expected_identities([int(s) for s in fn.keywords["seed"]], BATCHES) for fn in env_fns
-    ]
+    per_worker = [_expected_identities(fn.keywords["seed"], BATCHES) for fn in env_fns]
     assert collections.Counter(_identities(starts)) == collections.Counter(per_worker[0] + per_worker[1])
     # the workers' episodes differ: no task and no action sequence in common
     assert not set(per_worker[0]) & set(per_worker[1])
@@ -172,7 +172,7 @@ def test_bad_settings_are_refused_before_ray_starts():
     """Among them a generator pickled to every worker, which would draw the same noise on all of them."""
     seeds = SeedTree(0)
     probe = make_fetch_env(TASK, num_envs=1)
-    policy, _ = _explore_policy(probe, seeds)
+    policy, _, _ = _explore_policy(probe, seeds)
     probe.close()
     fns = worker_env_fns(TASK, seeds=seeds, num_workers=2, num_envs=1)
     kwargs = dict(frames_per_batch=2 * T, total_frames=4 * T, num_workers=2, episode_frames=T)
