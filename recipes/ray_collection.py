@@ -147,7 +147,7 @@ def make_ray_collector(
     Args:
         create_env_fn: one picklable env constructor per worker, each with its own seeds
             (:func:`worker_env_fns`).
-        policy: the (exploring) policy; its parameters and buffers are what
+        policy: the (exploring) policy, on the CPU; its parameters and buffers are what
             ``update_policy_weights_()`` sends.
 
     Keyword Args:
@@ -195,6 +195,13 @@ def make_ray_collector(
         raise ValueError(
             f"make_ray_collector: num_cpus_per_worker and torch_threads must be >= 1, got {num_cpus_per_worker}, "
             f"{torch_threads}."
+        )
+    devices = sorted({str(t.device) for t in (*policy.parameters(), *policy.buffers())} - {"cpu"})
+    if devices:
+        raise ValueError(
+            f"make_ray_collector: the policy has tensors on {devices}; the workers run it on the CPU next to their envs "
+            "(and hold no GPU). Give a CPU copy of the learner's policy, and before each update_policy_weights_() "
+            "copy the learner's state into it (cpu_policy.load_state_dict(learner_policy.state_dict()))."
         )
     paths = _generator_paths(policy)
     if explore_seeds is not None:

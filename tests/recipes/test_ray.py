@@ -168,6 +168,44 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
     assert sample.shape == (64,) and bool(torch.isfinite(sample["next", "reward"]).all())
 
 
+def test_recipe_trains_on_two_ray_workers(tmp_path, ray_down):
+    """``--train.collector ray --ray.workers 2``: 2 epochs x 2 cycles, each cycle 1 episode of each worker's env;
+    the saved buffer holds every one of those episodes once, and each fed the normalisers once."""
+    from pathlib import Path
+
+    from recipes.train import build, cli, main
+    from torchrl_demo.trainers import load_training_state
+
+    flags = [
+        "push-her", "--env.num-envs", "1", "--train.epochs", "2", "--train.cycles", "2", "--train.episodes-per-env",
+        "1", "--train.updates-per-step", "0.04", "--train.batch-size", "32", "--train.buffer-size", "5000",
+        "--train.seed", "7", "--train.threads", "1", "--train.state-every", "2", "--agent.hidden", "16", "16",
+        "--eval.n-test-rollouts", "1", "--eval.num-envs", "1", "--log.tracking-uri", f"sqlite:///{tmp_path}/mlflow.db",
+        "--log.out-dir", str(tmp_path / "runs"), "--log.no-progress",
+    ]
+    cycles = 2 * 2
+    summary = main(cli([*flags, "--train.collector", "ray", "--ray.workers", "2"]))
+    assert not ray.is_initialized()  # the run's own local head is down after it
+    assert summary["env_steps"] == cycles * 2 * T  # 2 workers x 1 env x 1 episode per cycle
+    assert summary["updates"] == cycles * 4  # 0.04 updates per env step of a 100-step cycle
+    assert [m["train/env_steps"] for m in summary["history"]] == [2 * 2 * T, 4 * 2 * T]
+    c = build(cli(flags))  # with the in-process collector: only its buffer and networks are wanted here
+    try:
+        load_training_state(Path(tmp_path / "runs" / summary["run_id"]), loss=c.loss, optim=c.optim, buffer=c.buffer)
+    finally:
+        c.collector.shutdown()
+        c.eval_env.close()
+    assert len(c.buffer) == summary["env_steps"]
+    assert int(c.loss.actor.obs_norm.count) == summary["env_steps"]  # each batch fed the normalisers once
+    rows = c.buffer[:]
+    assert bool(rows[T - 1 :: T]["next", "done"].all())
+    expected = [
+        _expected_identities(fn.keywords["seed"], cycles)
+        for fn in worker_env_fns(TASK, seeds=SeedTree(7), num_workers=2, num_envs=1)
+    ]
+    assert collections.Counter(_identities(rows[::T])) == collections.Counter(expected[0] + expected[1])
+
+
 def test_bad_settings_are_refused_before_ray_starts():
     """Among them a generator pickled to every worker, which would draw the same noise on all of them."""
     seeds = SeedTree(0)
@@ -186,6 +224,8 @@ def test_bad_settings_are_refused_before_ray_starts():
         make_ray_collector(fns, policy, **kwargs, explore_seeds=[1, 2, 3])
     with pytest.raises(ValueError, match="total_frames must be >= 1"):  # RayCollector would yield nothing
         make_ray_collector(fns, policy, **{**kwargs, "total_frames": -1}, explore_seeds=[1, 2])
+    with pytest.raises(ValueError, match=r"tensors on \['meta'\].*CPU copy"):  # e.g. a learner's policy on cuda
+        make_ray_collector(fns, copy.deepcopy(policy).to("meta"), **kwargs, explore_seeds=[1, 2])
     assert not ray.is_initialized()  # every refusal came before Ray was started
 
 
