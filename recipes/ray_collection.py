@@ -159,10 +159,10 @@ def make_ray_collector(
         num_workers: Ray actors, one per ``create_env_fn``.
         episode_frames: env steps of one round of whole episodes of one worker's env: its batch
             size times the episode length (``n_envs * 50`` on Fetch).
-        address: ``None`` starts a local head (``num_workers * num_cpus_per_worker +
-            1`` CPU slots: the workers' and one for the learner's process, which Ray does not
-            schedule) unless this process is already connected to Ray, whose runtime is then
-            used; else ``"auto"``, ``"HOST:6379"`` or ``"ray://HOST:10001"`` of a running cluster.
+        address: ``None`` starts a local head (``num_workers * num_cpus_per_worker + 1`` CPU
+            slots: the workers' and one for the learner's process, which Ray does not schedule);
+            else ``"auto"``, ``"HOST:6379"`` or ``"ray://HOST:10001"`` of a running cluster. A
+            process already connected to Ray keeps that runtime, whatever ``address`` says.
         num_cpus_per_worker: CPU slots each actor reserves (Ray places actors by them).
         torch_threads: ``torch.set_num_threads`` in each actor.
         explore_seeds: one seed per worker for the policy's ``torch.Generator`` (its exploration,
