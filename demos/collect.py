@@ -4,11 +4,14 @@
     python -m demos.collect --task FetchPush-v4 --episodes 100 --out demos/data/push_100 --render 3
     python -m demos.collect --task FetchSlide-v4 --episodes 100 --out demos/data/slide_100 --only-success
     python -m demos.collect --task FetchStack3-v0 --episodes 100 --out demos/data/stack3_100
+    python -m demos.collect --task FetchPush-v4 --style person --episodes 100 --out demos/data/push_person_100
 
-Deterministic for a given --seed and quality: attempt i is reset with its own stream of
-SeedSequence(seed) (episode_seed), so sets of different seeds share no episode. Prints the
-success rate; --render N writes GIFs of the first N demos next to the set (needs MUJOCO_GL=egl
-or osmesa on a machine without a display).
+--style person (Push, Slide, PickAndPlace) plays a person-like demonstrator whose errors depend
+on the situation; --quality (0..1) scales them. Deterministic for a given --seed and quality:
+attempt i is reset with its own stream of SeedSequence(seed) (episode_seed), so sets of
+different seeds share no episode. Prints the success rate (and, for Push, Slide and
+PickAndPlace, the failures by cause: failure_cause); --render N writes GIFs of the first N demos
+next to the set (needs MUJOCO_GL=egl or osmesa on a machine without a display).
 """
 
 from __future__ import annotations
@@ -25,7 +28,15 @@ import tqdm
 from tensordict import TensorDict
 
 import envs  # noqa: F401  (registers the FetchStack* ids with gymnasium)
-from demos.scripted import DEFAULT_QUALITY, Quality, StackQuality, make_demonstrator
+from demos.scripted import (
+    DEFAULT_PERSON_QUALITY,
+    DEFAULT_QUALITY,
+    PERSON_DEMONSTRATORS,
+    STYLES,
+    Quality,
+    StackQuality,
+    make_demonstrator,
+)
 from torchrl_demo.data.demos import save_demo_set
 from torchrl_demo.envs import FETCH_TASKS, STACK_TASKS
 from torchrl_demo.envs.sim_state import get_sim_state
@@ -37,6 +48,63 @@ def episode_seed(seed: int, attempt: int) -> int:
     stream of :class:`~torchrl_demo.trainers.SeedTree` (``seed + attempt`` made the sets of
     neighbouring seeds share all but one episode)."""
     return SeedTree(seed).int_seed("demos", 0, attempt)
+
+
+# tasks whose failed episodes failure_cause explains
+FAILURE_TASKS = ("FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4")
+
+
+def _held(observation: np.ndarray) -> np.ndarray:
+    """Per step: the object is between the fingers (within 3 cm of the gripper, fingers apart by
+    more than 3 cm: closed on nothing they touch)."""
+    rel = np.linalg.norm(observation[:, 6:9], axis=-1)
+    return (rel < 0.03) & (observation[:, 9] + observation[:, 10] > 0.03)
+
+
+def failure_cause(task: str, episode: TensorDict) -> str | None:
+    """Why a recorded Fetch Push / Slide / PickAndPlace episode (``[T]``) failed, from what
+    happened to the object (not from the demonstrator's intent, so that every style is judged
+    alike); ``None`` for a success (last-step ``next/is_success``).
+
+    All tasks: ``"fell off the table"`` (the object ended 5 cm below where it started).
+    Push and Slide: ``"never moved"`` (it moved less than 2 cm), else by the larger component of
+    the final error along the start-to-goal line: ``"off line"`` (sideways), ``"overshoot"``
+    (past the goal), ``"short"`` (before it).
+    PickAndPlace: ``"never grasped"`` (never between the fingers), ``"dropped"`` (grasped, not
+    held at the end), ``"held off the goal"`` (held still at the end, 5 to 10 cm from the
+    goal: misplaced), ``"ran out of time"`` (held at the end, moving or farther away).
+    """
+    if float(episode["next", "is_success"][-1]) > 0:
+        return None
+    obs = torch.cat([episode["observation"], episode["next", "observation"][-1:]]).numpy().astype(np.float64)
+    goal = episode["desired_goal"][0].numpy().astype(np.float64)
+    obj = obs[:, 3:6]
+    if obj[-1, 2] < obj[0, 2] - 0.05:
+        return "fell off the table"
+    if task == "FetchPickAndPlace-v4":
+        held = _held(obs)
+        if not held.any():
+            return "never grasped"
+        if not held[-1]:
+            return "dropped"
+        still = np.linalg.norm(obj[-1] - obj[-4]) < 0.01
+        return "held off the goal" if still and np.linalg.norm(obj[-1] - goal) < 0.1 else "ran out of time"
+    if np.linalg.norm(obj - obj[0], axis=-1).max() < 0.02:
+        return "never moved"
+    line = goal[:2] - obj[0, :2]
+    u = line / max(float(np.linalg.norm(line)), 1e-9)
+    err = obj[-1, :2] - goal[:2]
+    along, across = float(np.dot(err, u)), float(np.dot(err, [-u[1], u[0]]))
+    if abs(across) > abs(along):
+        return "off line"
+    return "overshoot" if along > 0 else "short"
+
+
+def grasps(episode: TensorDict) -> int:
+    """How many times the object came between the fingers (PickAndPlace; more than 1: regrasped)."""
+    obs = torch.cat([episode["observation"], episode["next", "observation"][-1:]]).numpy()
+    held = _held(obs)
+    return int(held[0]) + int((held[1:] & ~held[:-1]).sum())
 
 
 def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[TensorDict, list]:
@@ -97,18 +165,19 @@ def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[
 
 def collect(
     task: str, episodes: int, *, quality: Quality, seed: int, only_success: bool = False, render: int = 0,
-    progress: bool = True, max_attempts: int | None = None,
+    progress: bool = True, max_attempts: int | None = None, style: str = "scripted",
 ) -> tuple[TensorDict, dict, list]:
     """Returns ``(episodes [n, T], stats, videos)``; with ``only_success``, failed demos are
-    discarded until ``episodes`` successful ones are found (at most ``max_attempts`` tries)."""
+    discarded until ``episodes`` successful ones are found (at most ``max_attempts`` tries).
+    ``style``: the demonstrator's (:func:`demos.scripted.make_demonstrator`)."""
     import gymnasium as gym
 
     from torchrl_demo.envs.fetch import register_fetch_envs
 
     register_fetch_envs()
     env = gym.make(task, render_mode="rgb_array" if render else None)
-    demonstrator = make_demonstrator(task, quality, seed)
-    kept, videos, attempts, successes = [], [], 0, 0
+    demonstrator = make_demonstrator(task, quality, seed, style=style)
+    kept, videos, attempts, successes, failures, regrasped = [], [], 0, 0, {}, 0
     max_attempts = max_attempts or (episodes * 20 if only_success else episodes)
     bar = tqdm.tqdm(total=episodes, desc=f"demos {task}", disable=not progress)
     while len(kept) < episodes and attempts < max_attempts:
@@ -116,6 +185,11 @@ def collect(
         attempts += 1
         success = bool(td["next", "is_success"][-1] > 0)
         successes += success
+        if task in FAILURE_TASKS:
+            cause = failure_cause(task, td)
+            if cause is not None:
+                failures[cause] = failures.get(cause, 0) + 1
+            regrasped += task == "FetchPickAndPlace-v4" and grasps(td) > 1
         if frames:
             videos.append(frames)
         if success or not only_success:
@@ -130,6 +204,10 @@ def collect(
             "or raise the quality."
         )
     stats = {"attempts": attempts, "attempt_success_rate": successes / attempts}
+    if task in FAILURE_TASKS:  # over all attempts, kept or not
+        stats["failures"] = dict(sorted(failures.items(), key=lambda kv: -kv[1]))
+    if task == "FetchPickAndPlace-v4":
+        stats["regrasped"] = regrasped
     return torch.stack(kept), stats, videos
 
 
@@ -139,7 +217,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--out", required=True, help="directory of the demo set")
     parser.add_argument("--seed", type=int, default=0)
-    # quality flags default to the task's DEFAULT_QUALITY (demos/scripted.py)
+    parser.add_argument("--style", default="scripted", choices=STYLES,
+                        help="demonstrator: scripted (per-step random errors) or person (situation-dependent errors; "
+                        f"{', '.join(sorted(PERSON_DEMONSTRATORS))} only)")
+    parser.add_argument("--quality", type=float, default=None,
+                        help="--style person: 0..1, its imperfections are scaled by 1 - quality "
+                        f"(default {DEFAULT_PERSON_QUALITY.quality})")
+    # quality flags default to the task's DEFAULT_QUALITY (or DEFAULT_PERSON_QUALITY) (demos/scripted.py)
     parser.add_argument("--action-noise", type=float, default=None, help="std of Gaussian action noise")
     parser.add_argument("--hesitation", type=float, default=None, help="probability of pausing per step")
     parser.add_argument("--drop", type=float, default=None, help="probability per step of opening the fingers while carrying")
@@ -153,9 +237,20 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    base = DEFAULT_QUALITY[args.task]
+    if args.style == "person":
+        if args.task not in PERSON_DEMONSTRATORS:
+            parser.error(f"--style person: no person-like demonstrator for {args.task}; available: "
+                         f"{', '.join(sorted(PERSON_DEMONSTRATORS))}.")
+        if args.quality is not None and not (np.isfinite(args.quality) and 0.0 <= args.quality <= 1.0):
+            parser.error(f"--quality must be a number in [0, 1] (1: no imperfections), got {args.quality}.")
+        base = DEFAULT_PERSON_QUALITY
+    elif args.quality is not None:
+        parser.error("--quality: only with --style person (the scripted style's quality flags are --action-noise, "
+                     "--hesitation, --drop, --gain).")
+    else:
+        base = DEFAULT_QUALITY[args.task]
     # every quality flag given reaches the task's quality; a stacking flag for another task is an error
-    flags = [f.name for f in dataclasses.fields(StackQuality)]  # the common fields, then the stacking ones
+    flags = [f.name for f in dataclasses.fields(StackQuality)] + ["quality"]  # common fields, stacking ones, person's
     given = {f: getattr(args, f) for f in flags if getattr(args, f) is not None}
     ignored = sorted(f for f in given if f not in {f.name for f in dataclasses.fields(base)})
     if ignored:
@@ -168,10 +263,11 @@ def main(argv: list[str] | None = None) -> dict:
     start = time.perf_counter()
     episodes, stats, videos = collect(
         args.task, args.episodes, quality=quality, seed=args.seed, only_success=args.only_success,
-        render=args.render, progress=not args.no_progress,
+        render=args.render, progress=not args.no_progress, style=args.style,
     )
     seconds = time.perf_counter() - start
-    generator = {"name": f"demos.scripted.{type(make_demonstrator(args.task)).__name__}", "quality": quality.to_dict(),
+    name = type(make_demonstrator(args.task, style=args.style)).__name__
+    generator = {"name": f"demos.scripted.{name}", "style": args.style, "quality": quality.to_dict(),
                  "only_success": args.only_success}
     meta = save_demo_set(
         args.out, episodes, task=args.task, generator=generator, seed=args.seed,
@@ -184,6 +280,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(
         f"{args.task}: {meta['num_episodes']} demos, success rate {meta['success_rate']:.2f} "
         f"({stats['attempts']} attempts), {seconds:.1f} s, {size / 1e6:.1f} MB in {out}"
+        + (f"; failures: {stats['failures']}" if "failures" in stats else "")
         + (f", {len(videos)} GIFs (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')})" if videos else "")
     )
     return meta
