@@ -45,6 +45,9 @@ def register_fetch_envs() -> None:
     import gymnasium as gym
     import gymnasium_robotics
 
+    from torchrl_demo.envs.mujoco_compat import apply_mujoco_compat
+
+    apply_mujoco_compat()  # gymnasium-robotics 1.4.2's Fetch envs on mujoco >= 3.12 (a no-op below)
     gym.register_envs(gymnasium_robotics)
 
 
