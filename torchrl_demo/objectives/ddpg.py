@@ -85,6 +85,9 @@ class GoalDDPGLoss(LossModule):
             reward: reward of the transition.
             terminated: true terminal states (no bootstrap); truncation is ignored on purpose.
             is_demo: bool mask of demonstration rows (read unless ``lambda_bc == 0``).
+            value_target: the critic targets ``y_t`` ``[B, 1]``, if the batch has them (e.g.
+                computed by :meth:`value_target` for several batches at once, as
+                :func:`~torchrl_demo.trainers.update` does); otherwise computed here.
         """
 
         observation: NestedKey = "observation"
@@ -93,6 +96,7 @@ class GoalDDPGLoss(LossModule):
         reward: NestedKey = ("next", "reward")
         terminated: NestedKey = ("next", "terminated")
         is_demo: NestedKey = "is_demo"
+        value_target: NestedKey = "value_target"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -186,7 +190,9 @@ class GoalDDPGLoss(LossModule):
             pi = self.actor(td.get(k.observation), td.get(k.desired_goal))
             out = self._bc_terms(td, pi, None, None)
             return TensorDict(out, batch_size=[])
-        target = self.value_target(td)
+        target = td.get(k.value_target, None)
+        if target is None:
+            target = self.value_target(td)
         q = self.critic(td.get(k.observation), td.get(k.desired_goal), td.get(k.action))
         loss_value = (target - q).pow(2).mean()
         pi, q_pi = self.actor_terms(td)

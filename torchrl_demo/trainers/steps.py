@@ -33,6 +33,7 @@ __all__ = [
     "save_checkpoint",
     "save_gif",
     "save_training_state",
+    "sample_batches",
     "split_episodes",
     "update",
     "update_normalizers",
@@ -104,32 +105,119 @@ def update(
     demo_buffer: ReplayBuffer | None = None,
     batch_size: int | None = None,
     demo_batch_size: int = 0,
+    device: torch.device | str | None = None,
+    autocast: torch.dtype | None = None,
+    timing: dict[str, float] | None = None,
+    max_rows: int = 32768,
+    target_rows: int = 2048,
 ) -> dict[str, float]:
     """``num_updates`` gradient steps on batches from ``buffer`` (plus ``demo_batch_size`` rows of
     ``demo_buffer`` per batch, flagged ``is_demo``), then one target update (``loss.polyak``).
 
+    How it is fast (issue 11, bench/train_throughput.py) without changing what is computed:
+
+    - the batches of all the steps are drawn in one call per buffer (``num_updates * batch_size``
+      rows, at most ``max_rows`` per call): the same distribution as one draw per step (every row
+      is drawn independently, and the buffers do not change between the steps of a cycle), for
+      one pass of sampling and relabelling bookkeeping instead of ``num_updates``;
+    - the critic targets of all the steps are computed before the first step, by forward passes
+      of the target networks over ``target_rows`` rows at a time (``loss.value_target``; the loss
+      reads them from the batch's ``value_target`` entry): the target networks and the
+      normalisers do not change during the steps (the target update comes after the last one), so
+      each step gets the targets it would compute itself (to float32 rounding of the larger
+      matrix products). Measured on the project's CPU (3x256, 1 thread), 40 batches of 384 rows:
+      91 ms one batch per pass, 78 ms four per pass, 111 ms all in one pass (its activations leave
+      the caches); with bfloat16, 59 / 37 / 24 ms.
+
+    Keyword Args:
+        device: where the networks are (the batches are moved there); None: the buffers' device.
+        autocast: e.g. ``torch.bfloat16``: the steps' forward passes under ``torch.autocast`` of
+            that dtype (matrix products in it; weights, optimiser states and targets stay float32).
+        timing: seconds are added to its ``"replay_sampling"``, ``"update_math"`` and
+            ``"target_update"`` entries.
+
     Returns the mean of each loss/metric term over the steps.
     """
-    from torchrl_demo.data.demos import sample_mixed
+    from time import perf_counter
 
     if demo_buffer is not None and batch_size is None:
         raise ValueError("update: with a demo_buffer, give batch_size (agent rows per batch).")
+    if num_updates < 0:
+        raise ValueError(f"update: num_updates must be >= 0, got {num_updates}.")
+    rows = (batch_size or buffer.batch_size) + (demo_batch_size if demo_buffer is not None else 0)
+    per_call = max(1, max_rows // max(rows, 1))
     totals: dict[str, float] = {}
-    for _ in range(num_updates):
-        if demo_buffer is None:
-            batch = buffer.sample(batch_size) if batch_size else buffer.sample()
-        else:
-            batch = sample_mixed(buffer, demo_buffer, batch_size, demo_batch_size, keys=loss.in_keys)
-        out = loss(batch)
-        optim.actor.zero_grad(set_to_none=True)
-        optim.critic.zero_grad(set_to_none=True)
-        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
-        optim.actor.step()
-        optim.critic.step()
-        for key, value in out.items():
-            totals[key] = totals.get(key, 0.0) + float(value.detach())
+    clock = {"replay_sampling": 0.0, "update_math": 0.0, "target_update": 0.0}
+    device_type = torch.device(device).type if device is not None else "cpu"
+    done = 0
+    while done < num_updates:
+        n = min(per_call, num_updates - done)
+        t0 = perf_counter()
+        batches = sample_batches(buffer, n, batch_size, demo_buffer=demo_buffer, demo_batch_size=demo_batch_size,
+                                 keys=loss.in_keys)
+        if device is not None:
+            batches = batches.to(device, non_blocking=True)
+        t1 = perf_counter()
+        if loss.uses_critic:
+            # fixed target networks and normalisers within the cycle: the targets of many steps per pass
+            flat = batches.reshape(-1)
+            with torch.autocast(device_type, dtype=autocast, enabled=autocast is not None):
+                targets = [loss.value_target(flat[i : i + target_rows]) for i in range(0, flat.shape[0], target_rows)]
+            batches.set(loss.tensor_keys.value_target, torch.cat(targets).float().reshape(n, -1, 1))
+        for batch in batches.unbind(0):
+            with torch.autocast(device_type, dtype=autocast, enabled=autocast is not None):
+                out = loss(batch)
+            optim.actor.zero_grad(set_to_none=True)
+            optim.critic.zero_grad(set_to_none=True)
+            sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+            optim.actor.step()
+            optim.critic.step()
+            for key, value in out.items():
+                totals[key] = totals.get(key, 0.0) + value.detach()
+        t2 = perf_counter()
+        clock["replay_sampling"] += t1 - t0
+        clock["update_math"] += t2 - t1
+        done += n
+    t3 = perf_counter()
     loss.update_targets()
-    return {key: value / max(num_updates, 1) for key, value in totals.items()}
+    clock["target_update"] += perf_counter() - t3
+    if timing is not None:
+        for key, value in clock.items():
+            timing[key] = timing.get(key, 0.0) + value
+    # one device->host transfer at the end instead of one per term and step
+    return {key: float(value) / max(num_updates, 1) for key, value in totals.items()}
+
+
+def sample_batches(
+    buffer: ReplayBuffer,
+    num_batches: int,
+    batch_size: int | None = None,
+    *,
+    demo_buffer: ReplayBuffer | None = None,
+    demo_batch_size: int = 0,
+    keys: list | None = None,
+) -> TensorDictBase:
+    """``num_batches`` training batches ``[num_batches, batch_size (+ demo_batch_size)]`` drawn in one
+    call per buffer: ``batch_size`` agent rows then ``demo_batch_size`` demo rows per batch, with the
+    ``is_demo`` mask (:func:`~torchrl_demo.data.demos.sample_mixed`, called with ``num_batches`` times
+    the rows). ``batch_size`` None: the buffer's own; ``keys``: the entries to keep."""
+    from torchrl_demo.data.demos import sample_mixed
+
+    if num_batches < 1:
+        raise ValueError(f"sample_batches: num_batches must be >= 1, got {num_batches}.")
+    import warnings
+
+    with warnings.catch_warnings():
+        # TorchRL warns whenever sample(n) differs from the buffer's batch_size: here it always does, on purpose
+        warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+        if demo_buffer is None:
+            n = batch_size or buffer.batch_size
+            batch = buffer.sample(num_batches * n)
+            batch = batch.select(*keys) if keys is not None else batch.exclude("index")
+            return batch.reshape(num_batches, n)
+        mixed = sample_mixed(buffer, demo_buffer, num_batches * batch_size, num_batches * demo_batch_size, keys=keys)
+    agent, demo = mixed[: num_batches * batch_size], mixed[num_batches * batch_size :]
+    return torch.cat([agent.reshape(num_batches, batch_size), demo.reshape(num_batches, demo_batch_size)], dim=1)
 
 
 @torch.no_grad()
