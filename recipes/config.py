@@ -143,9 +143,29 @@ class TrainConfig:
     """Seed of torch and of the envs."""
     threads: int | None = None
     """torch intra-op threads (None: torch's default, one per core)."""
+    collector: Literal["sync", "async", "ray"] = "sync"
+    """How episodes are collected: sync (TorchRL's Collector in this process: collect, then learn, in turn),
+    async (TorchRL's MultiAsyncCollector with one worker process that collects the next cycle's episodes while
+    this process learns from the last ones, on the two cores; the episodes of cycle c+1 are collected with the
+    policy of the start of cycle c, one cycle behind sync), or ray (TorchRL's RayCollector over ray.workers
+    workers, docs/ray.md). Same episodes per cycle and updates per env step in each; docs/performance.md."""
+    device: str = "cpu"
+    """Device of the networks, optimisers and sampled batches (e.g. cuda); the replay storage and the envs
+    stay on the CPU."""
+    precision: Literal["float32", "bfloat16"] = "float32"
+    """Matrix products of the updates' forward passes: float32, or bfloat16 under torch.autocast (weights,
+    optimiser states and critic targets stay float32; fast on CPUs with AMX/AVX-512 BF16 and on GPUs)."""
     state_every: int = 1
     """Epochs between resumable states (replay buffer + checkpoint) in out_dir/<run_id>/state; 0: never.
     With 1, a resumed run's metrics have no gaps and no duplicates."""
+
+
+@dataclass
+class RayConfig:
+    workers: int = 2
+    """Ray workers collecting episodes (train.collector=ray), each with env.num_envs envs."""
+    address: str | None = None
+    """Ray cluster to collect on: auto, HOST:6379 or ray://HOST:10001; None: a local head on 127.0.0.1."""
 
 
 @dataclass
@@ -189,11 +209,14 @@ class Config:
     demo: DemoConfig = field(default_factory=DemoConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
     log: LogConfig = field(default_factory=LogConfig)
 
     def env_steps_per_cycle(self) -> int:
-        """Env steps a cycle collects: env.num_envs x train.episodes_per_env x env.max_episode_steps."""
-        return self.env.num_envs * self.train.episodes_per_env * self.env.max_episode_steps
+        """Env steps a cycle collects: env.num_envs x train.episodes_per_env x env.max_episode_steps (x ray.workers
+        with train.collector=ray: each worker collects that many)."""
+        workers = self.ray.workers if self.train.collector == "ray" else 1
+        return workers * self.env.num_envs * self.train.episodes_per_env * self.env.max_episode_steps
 
     def updates_per_cycle(self) -> int:
         """Gradient steps per cycle: train.updates_per_step x :meth:`env_steps_per_cycle` (whole, see validate)."""
@@ -211,6 +234,8 @@ class Config:
 # Options that may differ between a run and its resumption.
 RESUMABLE_CHANGES = (
     "train.epochs", "train.target_success", "train.state_every", "log.progress", "log.resume", "log.video_every",
+    # where and how it runs, not what it learns: a run may continue on another machine
+    "train.collector", "train.device", "ray.workers", "ray.address",
 )
 
 
@@ -285,6 +310,7 @@ RANGES: dict[str, Range] = {
     "train.seed": _COUNT0,
     "train.threads": _COUNT,
     "train.state_every": _COUNT0,  # 0: never
+    "ray.workers": _COUNT,
     "eval.n_test_rollouts": _COUNT,
     "eval.num_envs": _COUNT,
     "log.video_every": _COUNT0,  # 0: no videos
@@ -343,7 +369,7 @@ def config_problems(cfg: Config) -> list[str]:
         return not bad.intersection(keys)
 
     env, train, demo, agent = cfg.env, cfg.train, cfg.demo, cfg.agent
-    per_cycle = ("env.num_envs", "train.episodes_per_env", "env.max_episode_steps")
+    per_cycle = ("env.num_envs", "train.episodes_per_env", "env.max_episode_steps", "train.collector", "ray.workers")
     steps = cfg.env_steps_per_cycle() if valid(*per_cycle) else None
     updates = train.updates_per_step * steps if steps is not None and valid("train.updates_per_step") else None
     if updates is not None and (abs(updates - round(updates)) > 1e-6 or round(updates) < 1):
@@ -399,4 +425,19 @@ def config_problems(cfg: Config) -> list[str]:
             f"{flag('log.resume')} {cfg.log.resume}: no run directory {Path(cfg.log.out_dir) / cfg.log.resume} "
             f"(runs are in {flag('log.out_dir')} {cfg.log.out_dir})"
         )
+    if valid("train.device", "train.collector") and cfg.train.collector != "sync" and cfg.train.device != "cpu":
+        problems.append(
+            f"{flag('train.collector')} {cfg.train.collector}: its workers' policy runs on the CPU; with "
+            f"{flag('train.device')} {cfg.train.device} use {flag('train.collector')} sync (the envs are on the CPU either way)"
+        )
+    if valid("train.device"):
+        import torch
+
+        try:
+            device = torch.device(cfg.train.device)
+        except RuntimeError:
+            problems.append(f"{flag('train.device')} {cfg.train.device!r}: not a torch device (cpu, cuda, cuda:1, ...)")
+        else:
+            if device.type == "cuda" and not torch.cuda.is_available():
+                problems.append(f"{flag('train.device')} {cfg.train.device}: no CUDA device is available here")
     return problems

@@ -13,6 +13,7 @@ normalisers -> gradient steps -> target update), an evaluation, a checkpoint and
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import time
@@ -35,7 +36,7 @@ from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
 from torchrl_demo.envs import STACK_TASKS, DemoStateReset, FetchEnv, fetch_reward_fn, make_fetch_env, parse_stack_task
-from torchrl_demo.envs.fetch import register_fetch_envs
+from torchrl_demo.envs.fetch import _stack_spec, register_fetch_envs
 from torchrl_demo.envs.stack_layout import same_world
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
@@ -124,6 +125,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
         env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip,
         task=cfg.env.task, actor=cfg.agent.actor,
     )
+    policy.to(cfg.train.device)  # the actor and critic share the normalisers; the critic is moved with the loss
     action_spec = env.action_spec_unbatched
     exploration = GoalExploration(
         action_spec.space.low,
@@ -147,7 +149,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
         lambda_bc=cfg.agent.lambda_bc,
         q_filter=cfg.agent.q_filter,
         bc_reduction=cfg.agent.bc_reduction,
-    )
+    ).to(cfg.train.device)
     optim = DDPGOptimizers.adam(
         loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay
     )
@@ -159,13 +161,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
     frames = cfg.env_steps_per_cycle()
     collector = None
     if cfg.train.collect:
-        collector = Collector(
-            env,
-            explore_policy,
-            frames_per_batch=frames,
-            total_frames=frames * cfg.train.cycles * cfg.train.epochs,
-            auto_register_policy_transforms=False,
-        )
+        collector = make_collector(cfg, env, explore_policy, seeds, segment, demo_reset)
     demos = demo_metadata = None
     if cfg.demo.path is not None:
         episodes, demo_metadata = load_demo_set(cfg.demo.path, task=_demo_task(cfg), env=env)
@@ -180,6 +176,59 @@ def build(cfg: Config, segment: int = 0) -> Components:
     return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos, demo_metadata)
 
 
+def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: int, demo_reset=None):
+    """The TorchRL collector of ``cfg.train.collector``, yielding ``cfg.env_steps_per_cycle()`` env steps
+    of whole episodes per batch (``[num_envs, T]``, or ``[workers * num_envs, T]`` for ray):
+
+    - ``sync``: :class:`~torchrl.collectors.Collector` stepping ``env`` in this process;
+    - ``async``: :class:`~torchrl.collectors.MultiAsyncCollector` with one worker process that builds its
+      own copy of ``env`` (same task, seeds and demo-state resets) and collects the next batch while this
+      process learns. Weights (and the normalisers' statistics, which are buffers of the policy) reach the
+      worker through ``SharedMemWeightSyncScheme(atomic=True)`` with ``update_at_each_batch``: when this
+      process takes batch c, the worker is idle; it gets a private copy of the current weights, then is told
+      to collect batch c + 1 with them. So every batch is collected with one version of the weights, the one
+      the learner had after c - 1 cycles (sync: after c), and a seeded run is reproducible (test). The
+      default, non-atomic scheme binds the worker to this process's tensors, and the optimiser's in-place
+      steps would reach it mid-episode.
+    - ``ray``: :func:`recipes.ray_collection.make_ray_collector` over ``cfg.ray.workers`` workers, each on its
+      own seed streams (docs/ray.md).
+    """
+    frames = cfg.env_steps_per_cycle()
+    total = frames * cfg.train.cycles * cfg.train.epochs
+    kind = cfg.train.collector
+    # the collector's policy runs on the CPU with the envs; the learner's copy may be on another device
+    device = torch.device(cfg.train.device)
+    if kind == "sync":
+        return Collector(
+            env, policy, frames_per_batch=frames, total_frames=total, auto_register_policy_transforms=False,
+            policy_device=device, env_device="cpu", storing_device="cpu",
+        )
+    task = _stack_spec(cfg.env.task) if cfg.env.task in STACK_TASKS else cfg.env.task  # workers get the EnvSpec
+    if kind == "async":
+        from torchrl.collectors import MultiAsyncCollector
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
+        make_env = functools.partial(
+            make_fetch_env, task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
+            seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
+        )
+        return MultiAsyncCollector(
+            [make_env], policy, frames_per_batch=frames, total_frames=total, update_at_each_batch=True,
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            auto_register_policy_transforms=False, num_threads=1,
+        )
+    from recipes.ray_collection import make_ray_collector, worker_env_fns, worker_explore_seeds
+
+    workers = cfg.ray.workers
+    return make_ray_collector(
+        worker_env_fns(task, seeds=seeds, num_workers=workers, num_envs=cfg.env.num_envs, segment=segment,
+                       demo_reset=demo_reset, parallel=cfg.env.parallel),
+        policy, frames_per_batch=frames, total_frames=total, num_workers=workers,
+        episode_frames=frames // workers, address=cfg.ray.address,
+        explore_seeds=worker_explore_seeds(seeds, workers, segment),
+    )
+
+
 def _collect_default_demos(task: str, path: str) -> None:
     from demos.collect import main as collect_demos
 
@@ -190,6 +239,12 @@ def _collect_default_demos(task: str, path: str) -> None:
 def _step(cfg: Config, env_steps: int, updates: int) -> int:
     """The MLflow step of an epoch's metrics: env steps, or updates for offline (bc) runs."""
     return env_steps if cfg.train.collect else updates
+
+
+def _with_other(timing: dict[str, float], wall: float) -> dict[str, float]:
+    """``timing`` and ``"other"``: the wall time of the loop in none of its parts (writing to the buffer,
+    normaliser updates, checkpoints, logging, Python)."""
+    return {**timing, "other": wall - sum(timing.values())}
 
 
 def _extra(cfg: Config, epoch: int, env_steps: int, updates: int, best: float) -> dict:
@@ -296,6 +351,9 @@ def main(cfg: Config) -> dict:
     video_env = FetchEnv(cfg.env.task, render_mode="rgb_array") if cfg.log.video_every else None
     start = time.perf_counter()
     steps_at_start, updates_at_start = env_steps, updates
+    # seconds of the training loop per part (summary["timing"], time/share/* metrics; bench/train_throughput.py)
+    timing = dict.fromkeys(("simulation", "replay_sampling", "update_math", "target_update", "evaluation"), 0.0)
+    autocast = {"float32": None, "bfloat16": torch.bfloat16}[cfg.train.precision]
     bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
     batches = iter(c.collector) if c.collector is not None else None
     # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
@@ -312,8 +370,12 @@ def main(cfg: Config) -> dict:
             train_success, terms = [], []
             for _ in range(cfg.train.cycles):
                 if batches is not None:
-                    # collect: num_envs * episodes_per_env whole episodes with the exploring policy
-                    episodes = split_episodes(next(batches))
+                    # collect: num_envs * episodes_per_env whole episodes with the exploring policy (async: the
+                    # worker collected them during the last cycle's updates; this is the wait for the rest)
+                    t_sim = time.perf_counter()
+                    batch = next(batches)
+                    timing["simulation"] += time.perf_counter() - t_sim
+                    episodes = split_episodes(batch)
                     env_steps += episodes.shape[0]
                     train_success.append(final_step_success(episodes))
                     # write, then refresh the normalisers from HER-relabelled samples of the new episodes
@@ -324,12 +386,16 @@ def main(cfg: Config) -> dict:
                     update(
                         c.loss, c.optim, learn_from, n_updates, demo_buffer=demo_rows,
                         batch_size=agent_rows, demo_batch_size=cfg.demo.batch_size,
+                        device=cfg.train.device, autocast=autocast, timing=timing,
                     )
                 )
                 updates += n_updates
-                if c.collector is not None:
+                if c.collector is not None and cfg.train.collector != "async":
+                    # (async: the collector sends them itself when it hands over the next batch, see make_collector)
                     c.collector.update_policy_weights_()
+            t_eval = time.perf_counter()
             ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T)
+            timing["evaluation"] += time.perf_counter() - t_eval
             elapsed = time.perf_counter() - start
             metrics = {
                 "eval/success_rate": ev["success_rate"],
@@ -342,6 +408,7 @@ def main(cfg: Config) -> dict:
                 "time/updates_per_second": (updates - updates_at_start) / elapsed,
                 "time/epoch_seconds": time.perf_counter() - t_epoch,
                 "time/elapsed_seconds": elapsed,
+                **{f"time/share/{k}": v / elapsed for k, v in _with_other(timing, elapsed).items()},
             }
             for key in terms[0]:
                 mean = sum(t[key] for t in terms) / len(terms)
@@ -377,6 +444,7 @@ def main(cfg: Config) -> dict:
             )
             if stop:
                 break
+        loop_seconds = time.perf_counter() - start  # the training loop, without the collector's shutdown below
         status = "FINISHED"
     finally:
         if c.collector is not None:
@@ -407,7 +475,8 @@ def main(cfg: Config) -> dict:
         "env_steps": env_steps,
         "updates": updates,
         "epochs": len(history),
-        "wall_seconds": time.perf_counter() - start,
+        "wall_seconds": loop_seconds,
+        "timing": {**_with_other(timing, loop_seconds), "wall": loop_seconds},
         "history": history,
     }
 

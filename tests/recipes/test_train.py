@@ -254,6 +254,60 @@ def video(store):
 
 
 @pytest.fixture(scope="module")
+def fast(store):
+    """The fast loop: episodes collected by a worker process (async), bfloat16 matrix products."""
+    cfg = _with(custom_config(store), train={"collector": "async", "precision": "bfloat16"})
+    c = build(cfg)
+    r = run_main(cfg)
+    r.c = c
+    yield r
+    _shutdown(c)
+
+
+@pytest.fixture(scope="module")
+def bf16(store):
+    """custom_config with bfloat16 matrix products only (same collector as ``ran``)."""
+    return run_main(_with(custom_config(store), train={"precision": "bfloat16"}))
+
+
+@pytest.fixture(scope="module")
+def gpu(store):
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    cfg = _with(custom_config(store), train={"device": "cuda"})
+    c = build(cfg)
+    r = run_main(cfg)
+    r.c = c
+    yield r
+    _shutdown(c)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(store):
+    """A ray build against a cluster address, stopped where TorchRL's RayCollector would connect: what the
+    recipe hands it (no Ray is started; tests/recipes/test_ray.py runs the real thing)."""
+    import recipes.ray_collection as rc
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def recorder(*args, **kwargs):
+        seen.update(kwargs, create_env_fn=args[0] if args else kwargs.get("create_env_fn"))
+        raise Stop
+
+    cfg = _with(custom_config(store), train={"collector": "ray"}, ray={"workers": 3, "address": "10.1.2.3:6379"})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rc, "RayCollector", recorder)
+        with pytest.raises(Stop):
+            build(cfg)
+    r = Result(cfg)
+    r.extra.update(seen)
+    return r
+
+
+@pytest.fixture(scope="module")
 def stacking(store):
     """A 2-block stacking build: the step reward, the attention actor, resets to demonstration states."""
     import gymnasium as gym
@@ -421,6 +475,18 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
                           r.summary["run_id"], "eval/success_rate")] == [10, 20]
                       and "train/success_rate" not in r.last and "loss/value" not in r.last),
     "train.seed": ("built", _check_seed),
+    # a worker process collects, and the run is the one its config describes
+    "train.collector": ("fast", lambda r, get: type(r.c.collector).__name__ == "MultiAsyncCollector"
+                        and r.summary["env_steps"] == get("ran").summary["env_steps"]
+                        and r.summary["updates"] == get("ran").summary["updates"]),
+    "train.device": ("gpu", lambda r, get: all(p.device.type == "cuda" for p in r.c.loss.parameters())
+                     and r.c.buffer.storage.device == torch.device("cpu") and r.summary["env_steps"] > 0),
+    # same run as ``ran`` but for the matrix products' precision: close, not equal
+    "train.precision": ("bf16", lambda r, get: r.last["loss/value"] != get("ran").last["loss/value"]
+                        and r.last["train/q_value"] == pytest.approx(get("ran").last["train/q_value"], rel=0.2, abs=0.05)),
+    "ray.workers": ("ray_cluster", lambda r, get: len(r.extra["create_env_fn"]) == 3
+                    and r.extra["frames_per_batch"] == 3 * r.cfg.env.num_envs * r.cfg.train.episodes_per_env * 50),
+    "ray.address": ("ray_cluster", lambda r, get: r.extra["ray_init_config"]["address"] == "10.1.2.3:6379"),
     "train.threads": ("built", lambda r, get: r.threads == r.cfg.train.threads),
     "train.state_every": ("ran", _check_state_every),
     "eval.n_test_rollouts": ("ran", lambda r, get: r.last["eval/episodes"] == r.cfg.eval.n_test_rollouts),

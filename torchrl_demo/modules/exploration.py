@@ -64,6 +64,26 @@ class GoalExploration(TensorDictModuleBase):
         self.register_buffer("low", low)
         self.register_buffer("high", high)
 
+    def __getstate__(self):
+        # The generator travels as its state in plain bytes: a worker process (TorchRL's multiprocess
+        # collectors, spawn) continues the same stream. Pickled as a torch.Generator, its state tensor goes
+        # through torch's shared-memory file descriptors, which fail on some machines ("unable to resize
+        # file ... Invalid argument", measured on the project's CPU machines) and kill the worker at start.
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
+        state = dict(state)
+        g = state.get("generator")
+        if g is not None:
+            state["generator"] = ("torch.Generator", str(g.device), g.get_state().numpy().tobytes())
+        return state
+
+    def __setstate__(self, state):
+        g = state.get("generator")
+        if isinstance(g, tuple) and g and g[0] == "torch.Generator":
+            generator = torch.Generator(device=g[1])
+            generator.set_state(torch.frombuffer(bytearray(g[2]), dtype=torch.uint8))
+            state = {**state, "generator": generator}
+        super().__setstate__(state)
+
     def explore(self, action: torch.Tensor) -> torch.Tensor:
         half = (self.high - self.low) / 2
         shape, g = action.shape, self.generator

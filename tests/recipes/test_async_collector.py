@@ -1,0 +1,73 @@
+"""The fast loop's collector (recipes.train.make_collector, train.collector=async): a worker process
+collects batch c + 1 while the learner learns from batch c.
+
+What must hold: every batch is collected with ONE version of the weights, the learner's when it took
+the previous batch (the optimiser's in-place steps and the normaliser updates in between never reach
+the worker mid-batch), and a seeded run is reproducible.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import pytest
+import torch
+
+from recipes.config import Config
+from recipes.train import build, main, make_collector
+from torchrl_demo.trainers import SeedTree
+
+pytestmark = pytest.mark.mujoco
+
+
+def _cfg(tmp_path, **train) -> Config:
+    cfg = Config()
+    cfg.env = dataclasses.replace(cfg.env, task="FetchReach-v4", num_envs=2)
+    cfg.agent = dataclasses.replace(cfg.agent, hidden=(32, 32))
+    cfg.train = dataclasses.replace(cfg.train, epochs=2, cycles=2, updates_per_step=0.02, batch_size=32,
+                                    buffer_size=2000, threads=1, collector="async", **train)
+    cfg.eval = dataclasses.replace(cfg.eval, n_test_rollouts=2, num_envs=2)
+    cfg.log = dataclasses.replace(cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path / "runs"),
+                                  progress=False)
+    return cfg
+
+
+def test_each_batch_is_collected_with_the_weights_of_the_previous_handover(tmp_path):
+    cfg = _cfg(tmp_path)
+    c = build(cfg)
+    c.collector.shutdown()
+    actor = c.loss.actor
+    # the deterministic policy (no exploration noise), so that actions are a function of the weights
+    collector = make_collector(cfg, c.env, c.policy, SeedTree(cfg.train.seed), 0)
+    snapshots = [copy.deepcopy(c.policy)]  # the weights sent at the start: batch 0
+    matched = []
+    try:
+        for i, batch in enumerate(collector):
+            obs = batch.select("observation", "desired_goal").clone()
+            with torch.no_grad():
+                by_version = [(s(obs.clone())["action"] - batch["action"]).abs().amax().item() for s in snapshots]
+            matched.append([j for j, err in enumerate(by_version) if err < 1e-5])
+            snapshots.append(copy.deepcopy(c.policy))  # what the learner has now: sent for batch i + 1
+            with torch.no_grad():  # a "cycle" of learning, in place, while the worker collects batch i + 1
+                actor.obs_norm.update(batch["observation"].reshape(-1, batch["observation"].shape[-1]) * (i + 2))
+                for p in actor.net.parameters():
+                    p.add_(0.05 * torch.randn_like(p))
+    finally:
+        collector.shutdown()
+        c.eval_env.close()
+    # batch 0 and 1: the initial weights (nothing had changed at the first handover); then exactly version i
+    assert matched[0] == [0] and matched[1] == [0, 1]
+    assert len(matched) == cfg.train.epochs * cfg.train.cycles == 4
+    assert matched[2:] == [[2], [3]], matched
+
+
+def test_async_run_is_reproducible(tmp_path):
+    a = main(_cfg(tmp_path / "a", precision="bfloat16"))
+    b = main(_cfg(tmp_path / "b", precision="bfloat16"))
+    keys = ["eval/success_rate", "eval/return", "train/success_rate", "loss/value", "loss/actor", "train/q_value"]
+    assert [[h[k] for k in keys] for h in a["history"]] == [[h[k] for k in keys] for h in b["history"]]
+    wa = torch.load(tmp_path / "a" / "runs" / a["run_id"] / "checkpoint.pt", weights_only=True)["loss"]
+    wb = torch.load(tmp_path / "b" / "runs" / b["run_id"] / "checkpoint.pt", weights_only=True)["loss"]
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert a["env_steps"] == 2 * 2 * 2 * 50 and a["updates"] == 2 * 2 * 2
