@@ -196,7 +196,7 @@ def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: 
     frames = cfg.env_steps_per_cycle()
     total = frames * cfg.train.cycles * cfg.train.epochs
     kind = cfg.train.collector
-    # the collector's policy runs on the CPU with the envs; the learner's copy may be on another device
+    # sync: the policy runs where the learner's networks are (train.device), the envs and the batches on the CPU
     device = torch.device(cfg.train.device)
     if kind == "sync":
         return Collector(
