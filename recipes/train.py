@@ -269,7 +269,14 @@ def _saved_epoch(cfg: Config) -> int:
     return int(read_checkpoint(state / "checkpoint.pt")["extra"]["epoch"])
 
 
+# Options added after runs were saved, with the values those runs ran with (issue 11): a run saved before an
+# option existed is resumed as if it had been given that value.
+ADDED_OPTIONS = {"train.collector": "sync", "train.device": "cpu", "train.precision": "float32", "ray.workers": 2,
+                 "ray.address": None}
+
+
 def _check_resumable(saved: dict, given: dict) -> None:
+    saved = {**{k: v for k, v in ADDED_OPTIONS.items() if k in given}, **saved}
     diff = {k: (saved.get(k), given.get(k)) for k in saved.keys() | given.keys() if saved.get(k) != given.get(k)}
     diff = {k: v for k, v in diff.items() if k not in RESUMABLE_CHANGES}
     if diff:

@@ -71,3 +71,17 @@ def test_async_run_is_reproducible(tmp_path):
     wb = torch.load(tmp_path / "b" / "runs" / b["run_id"] / "checkpoint.pt", weights_only=True)["loss"]
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
     assert a["env_steps"] == 2 * 2 * 2 * 50 and a["updates"] == 2 * 2 * 2
+
+
+def test_runs_saved_before_the_loop_options_resume_as_they_ran():
+    """A run saved before issue 11 has no train.collector / precision / device in its config: it ran the
+    synchronous float32 loop on the CPU, so resuming it with those values is accepted, bfloat16 is not."""
+    from recipes.config import flatten
+    from recipes.train import ADDED_OPTIONS, _check_resumable
+
+    given = flatten(Config())
+    old = {k: v for k, v in given.items() if k not in ADDED_OPTIONS}
+    _check_resumable(old, given)  # sync, float32, cpu: as it ran
+    _check_resumable(old, {**given, "train.collector": "async"})  # how it is collected may change
+    with pytest.raises(ValueError, match="train.precision: saved 'float32', given 'bfloat16'"):
+        _check_resumable(old, {**given, "train.precision": "bfloat16"})
