@@ -153,8 +153,9 @@ class TrainConfig:
     """Device of the networks, optimisers and sampled batches (e.g. cuda); the replay storage and the envs
     stay on the CPU."""
     precision: Literal["float32", "bfloat16"] = "float32"
-    """Matrix products of the updates' forward passes: float32, or bfloat16 under torch.autocast (weights,
-    optimiser states and critic targets stay float32; fast on CPUs with AMX/AVX-512 BF16 and on GPUs)."""
+    """Matrix products of the updates' forward passes (critic targets included): float32, or bfloat16 under
+    torch.autocast (weights, optimiser states, losses and the stored targets stay float32; fast on CPUs with
+    AMX/AVX-512 BF16 and on GPUs; a learning check against float32 in docs/performance.md)."""
     state_every: int = 1
     """Epochs between resumable states (replay buffer + checkpoint) in out_dir/<run_id>/state; 0: never.
     With 1, a resumed run's metrics have no gaps and no duplicates."""
@@ -165,7 +166,8 @@ class RayConfig:
     workers: int = 2
     """Ray workers collecting episodes (train.collector=ray), each with env.num_envs envs."""
     address: str | None = None
-    """Ray cluster to collect on: auto, HOST:6379 or ray://HOST:10001; None: a local head on 127.0.0.1."""
+    """Ray cluster to collect on: auto, HOST:6379 or ray://HOST:10001; None: a local head on this machine only
+    (one node, no dashboard; docs/ray.md)."""
 
 
 @dataclass
