@@ -36,29 +36,17 @@ from torchrl_demo.modules import make_actor_critic  # noqa: E402
 from torchrl_demo.objectives import GoalDDPGLoss  # noqa: E402
 from torchrl_demo.trainers import DDPGOptimizers, update  # noqa: E402
 
-T, OBS, GOAL, ACT = 50, 25, 3, 4  # FetchPickAndPlace-v4's sizes
+from bench.her_sampling import ACT, GOAL, OBS, T  # noqa: E402  (FetchPush/PickAndPlace-shaped data)
+from bench.her_sampling import episodes as her_episodes  # noqa: E402
+
 BATCHES = ((256, 128), (1024, 128), (4096, 0))
 
 
 def episodes(n: int, seed: int) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    rows = n * T
-
-    def walk(d):
-        x = torch.randn(n, T + 1, d, generator=g)
-        return x[:, :-1].reshape(rows, d), x[:, 1:].reshape(rows, d)
-
-    obs, next_obs = walk(OBS)
-    ag, next_ag = walk(GOAL)
-    goal = torch.randn(n, 1, GOAL, generator=g).expand(n, T, GOAL).reshape(rows, GOAL)
-    done = torch.zeros(rows, 1, dtype=torch.bool)
-    done[T - 1 :: T] = True
-    reward = -torch.ones(rows, 1)
-    return TensorDict({
-        "observation": obs, "achieved_goal": ag, "desired_goal": goal, "action": torch.rand(rows, ACT, generator=g) * 2 - 1,
-        "next": {"observation": next_obs, "achieved_goal": next_ag, "desired_goal": goal.clone(), "reward": reward,
-                 "done": done, "terminated": torch.zeros_like(done), "truncated": done.clone(), "is_success": reward + 1},
-    }, [rows])
+    """bench/her_sampling.py's synthetic episodes, with the ``("next", "is_success")`` a demo set has."""
+    td = her_episodes(n, torch.Generator().manual_seed(seed))
+    td.set(("next", "is_success"), td.get(("next", "reward")) + 1)
+    return td
 
 
 def setup(device: str, agent_rows: int, demo_rows: int, buffer_episodes: int):
