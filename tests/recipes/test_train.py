@@ -568,14 +568,19 @@ def test_method_presets_differ_only_where_the_paper_says():
     assert ours["demo.path"] == "demos/data/pick_and_place_100" and ours["demo.collect_missing"]
     # lambda_bc None: the loss weighs BC by 1/N_D of each batch, which follows --demo.batch-size
     assert (ours["agent.lambda_rl"], ours["agent.lambda_bc"], ours["agent.q_filter"]) == (1e-3, None, True)
+    # the paper's Training Details: uniform +-10 % noise, random actions with p = 0.1, L2 5e-3
+    assert (ours["explore.noise"], ours["explore.noise_scale"], ours["explore.random_eps"]) == ("uniform", 0.1, 0.1)
+    assert ours["agent.weight_decay"] == 5e-3
     her = flatten(cli(["pick-and-place-her"]))
     expected = {
         "no-bc": {"agent.lambda_rl": 1.0, "agent.lambda_bc": 0.0, "log.method": "no_bc"},
         "no-qfilter": {"agent.q_filter": False, "log.method": "no_qfilter"},
         "no-her": {"her.k": 0.0, "log.method": "no_her"},
         "ours-resets": {"demo.reset_prob": 0.5, "log.method": "ours_resets"},
+        "ours-baselines": {"explore.noise": "gaussian", "explore.noise_scale": 0.2, "explore.random_eps": 0.3,
+                           "agent.weight_decay": 0.0, "log.method": "ours_baselines"},
         "bc": {"her.k": 0.0, "agent.lambda_rl": 0.0, "agent.lambda_bc": 1.0, "agent.q_filter": False,
-               "agent.bc_reduction": "mean", "train.collect": False, "train.epochs": 20, "train.cycles": 10,
+               "agent.bc_reduction": "mean", "agent.weight_decay": 0.0, "train.collect": False, "train.epochs": 20, "train.cycles": 10,
                "log.method": "bc"},
     }
     for name, changes in expected.items():
@@ -587,7 +592,10 @@ def test_method_presets_differ_only_where_the_paper_says():
     paper = flatten(cli(["pick-and-place-ours-paper"]))
     assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] is None
     assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper",
-                            "ours-resets"}
+                            "ours-resets", "ours-baselines"}
+    # ours-baselines explores as her does
+    base = flatten(cli(["pick-and-place-ours-baselines"]))
+    assert all(base[f"explore.{k}"] == her[f"explore.{k}"] for k in ("noise", "noise_scale", "random_eps"))
     # each description gives the paper's name of the method
     assert all("paper" in d or "ablation" in d for name, (d, _) in presets().items() if name != "reach-ci")
 
