@@ -152,10 +152,12 @@ class TrainConfig:
     device: str = "cpu"
     """Device of the networks, optimisers and sampled batches (e.g. cuda); the replay storage and the envs
     stay on the CPU."""
-    precision: Literal["float32", "bfloat16"] = "float32"
+    precision: Literal["auto", "float32", "bfloat16"] = "float32"
     """Matrix products of the updates' forward passes (critic targets included): float32, or bfloat16 under
-    torch.autocast (weights, optimiser states, losses and the stored targets stay float32; fast on CPUs with
-    AMX/AVX-512 BF16 and on GPUs; a learning check against float32 in docs/performance.md)."""
+    torch.autocast (weights, optimiser states, losses and the stored targets stay float32; a learning check
+    against float32 in docs/performance.md), or auto: bfloat16 where the hardware has bfloat16 matrix units
+    (a CPU with AMX-BF16, a GPU that supports it), else float32. Measured: AMX runs them ~5x faster than
+    float32, a CPU without it (AVX-512 only) ~3.5x slower. The run logs what auto chose (tag precision)."""
     state_every: int = 1
     """Epochs between resumable states (replay buffer + checkpoint) in out_dir/<run_id>/state; 0: never.
     With 1, a resumed run's metrics have no gaps and no duplicates."""

@@ -62,10 +62,11 @@ def her(task: str) -> Config:
     """DDPG+HER, openai/baselines ``her`` defaults with one MPI worker: 3x256, batch 256, 2 episodes and
     40 updates per cycle, 50 cycles per epoch, gaussian noise 0.2, random actions 0.3; the fast loop
     (docs/performance.md): episodes collected in a worker process during the updates, bfloat16 matrix
-    products (``--train.collector sync --train.precision float32`` is the loop before issue 11)."""
+    products where the hardware has bfloat16 units (``--train.precision auto``; ``--train.collector sync
+    --train.precision float32`` is the loop before issue 11)."""
     return Config(
         env=EnvConfig(task=task, num_envs=2, max_episode_steps=episode_steps(task)),
-        train=TrainConfig(collector="async", precision="bfloat16"),
+        train=TrainConfig(collector="async", precision="auto"),
     )
 
 
@@ -151,7 +152,7 @@ def paper(task: str) -> Config:
         env=EnvConfig(task=task, num_envs=2, max_episode_steps=episode_steps(task)),
         agent=AgentConfig(hidden=(256, 256, 256, 256), weight_decay=PAPER_WEIGHT_DECAY),
         explore=ExploreConfig(**PAPER_EXPLORATION),
-        train=TrainConfig(batch_size=1024, collector="async", precision="bfloat16"),
+        train=TrainConfig(batch_size=1024, collector="async", precision="auto"),
     )
 
 

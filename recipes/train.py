@@ -330,7 +330,8 @@ def main(cfg: Config) -> dict:
         run_id=cfg.log.resume,
     )
     if not cfg.log.resume:
-        tags = {"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit()}
+        tags = {"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit(),
+                "precision": resolve_precision(cfg.train.precision, cfg.train.device)}
         if cfg.log.group:
             tags["group"] = cfg.log.group
         if c.demo_metadata is not None:
@@ -360,7 +361,7 @@ def main(cfg: Config) -> dict:
     steps_at_start, updates_at_start = env_steps, updates
     # seconds of the training loop per part (summary["timing"], time/share/* metrics; bench/train_throughput.py)
     timing = dict.fromkeys(("simulation", "replay_sampling", "update_math", "target_update", "evaluation"), 0.0)
-    autocast = {"float32": None, "bfloat16": torch.bfloat16}[cfg.train.precision]
+    autocast = {"float32": None, "bfloat16": torch.bfloat16}[resolve_precision(cfg.train.precision, cfg.train.device)]
     bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
     batches = iter(c.collector) if c.collector is not None else None
     # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
@@ -486,6 +487,25 @@ def main(cfg: Config) -> dict:
         "timing": {**_with_other(timing, loop_seconds), "wall": loop_seconds},
         "history": history,
     }
+
+
+def has_fast_bfloat16(device: str) -> bool:
+    """Whether ``device`` has bfloat16 matrix units: AMX-BF16 on a CPU (torch's own CPU capability
+    probe), ``torch.cuda.is_bf16_supported()`` on a GPU."""
+    if torch.device(device).type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    try:
+        return bool(torch._C._cpu._get_cpu_capability().get("amx_bf16"))
+    except AttributeError:  # a torch without the probe: float32, which is never the slow choice
+        return False
+
+
+def resolve_precision(precision: str, device: str) -> str:
+    """``train.precision`` as the run uses it: ``auto`` is bfloat16 where ``has_fast_bfloat16(device)``, else
+    float32 (a CPU without AMX runs bfloat16 matrix products ~3.5x slower than float32: docs/performance.md)."""
+    if precision != "auto":
+        return precision
+    return "bfloat16" if has_fast_bfloat16(device) else "float32"
 
 
 def cli(args: list[str] | None = None) -> Config:

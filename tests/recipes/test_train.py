@@ -600,6 +600,19 @@ def test_method_presets_differ_only_where_the_paper_says():
     assert all("paper" in d or "ablation" in d for name, (d, _) in presets().items() if name != "reach-ci")
 
 
+def test_precision_auto_follows_the_hardware(monkeypatch):
+    from recipes.train import resolve_precision
+
+    assert cli(["push-her"]).train.precision == "auto" and cli(["push-ours-paper"]).train.precision == "auto"
+    monkeypatch.setattr(torch._C._cpu, "_get_cpu_capability", lambda: {"amx_bf16": True, "avx512_f": True})
+    assert resolve_precision("auto", "cpu") == "bfloat16"
+    monkeypatch.setattr(torch._C._cpu, "_get_cpu_capability", lambda: {"amx_bf16": False, "avx512_f": True})
+    assert resolve_precision("auto", "cpu") == "float32"  # bfloat16 without AMX is ~3.5x slower here
+    assert resolve_precision("bfloat16", "cpu") == "bfloat16" and resolve_precision("float32", "cpu") == "float32"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_precision("auto", "cuda") == "float32"
+
+
 def test_init_actor_must_match_the_actor(store, offline):
     best = offline.run_dir / "best.pt"
     wrong = cli(["reach-bc-her", *_base_flags(store), "--agent.init-actor", str(best), "--agent.hidden", "8", "8"])
