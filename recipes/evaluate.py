@@ -28,7 +28,7 @@ from pathlib import Path
 
 from recipes.stats import wilson_interval
 from recipes.tracking import DEFAULT_TRACKING_URI, mlflow_run_id
-from recipes.train import make_networks
+from recipes.train import flush_denormals, make_networks
 from torchrl_demo.envs import make_fetch_env
 from torchrl_demo.objectives import GoalDDPGLoss
 from torchrl_demo.trainers import EVAL_TASKS, SELECTION_TASKS, evaluate, read_checkpoint
@@ -127,6 +127,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--log-to-run", action="store_true", help="log each result to its checkpoint's MLflow run")
     parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI))
     args = parser.parse_args(argv)
+    flush_denormals()  # a policy with subnormal weights runs several times slower otherwise
     paths = [Path(p) for p in args.checkpoints] + checkpoints_of(args.run, args.out_dir)
     if not paths:
         parser.error("give checkpoint files or --run RUN_ID")

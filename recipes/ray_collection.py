@@ -123,8 +123,10 @@ def _generator_paths(policy: nn.Module) -> list[str]:
 
 
 def _in_worker(make_env: Callable[[], EnvBase], torch_threads: int) -> EnvBase:
-    """Runs in the Ray actor, before its collector exists: its torch thread count, then its env."""
+    """Runs in the Ray actor, before its collector exists: its torch thread count, subnormals flushed (as
+    ``recipes.train.flush_denormals``), then its env."""
     torch.set_num_threads(torch_threads)
+    torch.set_flush_denormal(True)
     return make_env()
 
 

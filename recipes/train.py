@@ -110,6 +110,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
     torch.manual_seed(seeds.int_seed("init", segment))
     if cfg.train.threads is not None:
         torch.set_num_threads(cfg.train.threads)
+    flush_denormals()
     # "Ours, Resets": training episodes may start from demonstration states; the evaluation env never does
     demo_reset = None
     if cfg.demo.reset_prob > 0:
@@ -176,6 +177,20 @@ def build(cfg: Config, segment: int = 0) -> Components:
     return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos, demo_metadata)
 
 
+def flush_denormals() -> None:
+    """Treat subnormal floats as zero in this process's CPU math (``torch.set_flush_denormal``). Measured:
+    with L2 5e-3 (the paper's, Adam weight_decay) 40-47 % of the critic's hidden weights of a
+    pick-and-place-ours run were subnormal after 10,000 env steps, and its updates ran 3.5x slower
+    (13.9 -> 3.9 updates/s; docs/performance.md). Values below 1.2e-38 carry nothing a policy needs."""
+    torch.set_flush_denormal(True)
+
+
+def _worker_env(*args, **kwargs) -> EnvBase:
+    """``make_fetch_env`` in a collector worker process, which also runs the policy: flush subnormals there."""
+    flush_denormals()
+    return make_fetch_env(*args, **kwargs)
+
+
 def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: int, demo_reset=None):
     """The TorchRL collector of ``cfg.train.collector``, yielding ``cfg.env_steps_per_cycle()`` env steps
     of whole episodes per batch (``[num_envs, T]``, or ``[workers * num_envs, T]`` for ray):
@@ -209,7 +224,7 @@ def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: 
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
         make_env = functools.partial(
-            make_fetch_env, task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
+            _worker_env, task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
             seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
         )
         return MultiAsyncCollector(

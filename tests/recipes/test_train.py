@@ -600,6 +600,19 @@ def test_method_presets_differ_only_where_the_paper_says():
     assert all("paper" in d or "ablation" in d for name, (d, _) in presets().items() if name != "reach-ci")
 
 
+def test_the_recipe_flushes_subnormals(store):
+    """L2 5e-3 drives unused weights into the subnormal range, where CPU matrix products are ~30x slower
+    (docs/performance.md): the recipe's process computes with them flushed to zero."""
+    torch.set_flush_denormal(False)
+    try:
+        assert (torch.tensor([1e-39]) * 0.5).item() != 0.0
+        c = build(custom_config(store))
+        _shutdown(c)
+        assert (torch.tensor([1e-39]) * 0.5).item() == 0.0
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def test_precision_auto_follows_the_hardware(monkeypatch):
     from recipes.train import resolve_precision
 
