@@ -3,7 +3,7 @@
 Paper names (Nair et al. 2018, Fig. 3 and 5): ``her`` = "HER", ``ours`` = "Ours", ``bc`` =
 "BC", ``bc-her`` = "BC+HER", ``no-bc`` = "No BC" (demo buffer only), ``no-qfilter`` = "No Q-Filter",
 ``no-her`` = "No HER", ``ours-resets`` = "Ours, Resets" (stacking). ``ours`` and its ablations use the
-paper's exploration and L2; ``ours-baselines`` is Ours with baselines' exploration (the ``ours`` of
+paper's exploration (not its L2, measured to stop learning: PAPER_WEIGHT_DECAY); ``ours-baselines`` is Ours with baselines' exploration (the ``ours`` of
 before issue 14). The ``-paper`` presets use the paper's network and batch sizes.
 
 Stacking presets ``stack{N}-{method}`` (N = 2..6, the paper's Table 1) run ``FetchStack{N}-v0``
@@ -73,15 +73,19 @@ def her(task: str) -> Config:
 # Nair et al. (2018), Training Details: "we sample random actions uniformly within the action space with
 # probability 0.1 at every step, and the noise process N is uniform over +-10% of the maximum value of
 # each action dimension"; "L2 regularization with the coefficient 5e-3" (Adam weight_decay on both
-# networks: the gradient of tf's l2_regularizer(5e-3), docs/differences.md item 5).
+# networks: the gradient of tf's l2_regularizer(5e-3), docs/differences.md item 5). The ``ours`` presets
+# leave the L2 out: measured on FetchPickAndPlace-v4 (docs/results.md, issue 14), with it the actor cannot
+# fit the demonstrations (BC error 0.23-0.30 after 35,000 env steps against 0.07-0.09 without) and two
+# seeds ended at 0.18 and 0.28 after 60,000 env steps, where the same runs without it learn.
 PAPER_EXPLORATION = {"noise": "uniform", "noise_scale": 0.1, "random_eps": 0.1}
 PAPER_WEIGHT_DECAY = 5e-3
 
 
 def ours(task: str, base: Config | None = None) -> Config:
-    """The paper's method as its Training Details state it: DDPG+HER, N_D=128 HER-relabelled demo rows in
-    every batch (actor and critic updates), actor loss 1e-3 * RL + (1/N_D) * Q-filtered BC, the paper's
-    exploration (uniform +-10 % noise, random actions with p = 0.1) and L2 5e-3. Network and batch sizes
+    """The paper's method: DDPG+HER, N_D=128 HER-relabelled demo rows in every batch (actor and critic
+    updates), actor loss 1e-3 * RL + (1/N_D) * Q-filtered BC, the paper's exploration (uniform +-10 % noise,
+    random actions with p = 0.1); not its L2 5e-3 (measured to stop learning, see PAPER_WEIGHT_DECAY;
+    ``--agent.weight-decay 5e-3`` puts it back; ``ours-paper`` has it). Network and batch sizes
     are baselines' single-worker ones (3x256 hidden, i.e. 4 weight layers, the reading of the authors'
     baselines fork; N = 256): N = 1024 halves the loop's speed here (``ours-paper``: 4x256 hidden and
     N = 1024; docs/differences.md item 6). The demo set is made if missing."""
@@ -90,18 +94,17 @@ def ours(task: str, base: Config | None = None) -> Config:
         cfg,
         demo={"path": default_demo_path(task), "batch_size": 128, "collect_missing": True},
         # lambda_bc None: 1/N_D, following demo.batch_size
-        agent={"lambda_rl": 1e-3, "lambda_bc": None, "q_filter": True, "weight_decay": PAPER_WEIGHT_DECAY},
+        agent={"lambda_rl": 1e-3, "lambda_bc": None, "q_filter": True},
         explore=PAPER_EXPLORATION,
         log={"method": "ours"},
     )
 
 
 def ours_baselines(task: str) -> Config:
-    """Ours with openai/baselines' ``her`` exploration (Gaussian 0.2, random actions with p = 0.3) and no
-    weight decay, the defaults the paper's authors' baselines fork kept: the ``ours`` preset before
-    issue 14 (every earlier Ours result in docs/results.md ran with it)."""
-    return _with(ours(task), agent={"weight_decay": 0.0},
-                 explore={"noise": "gaussian", "noise_scale": 0.2, "random_eps": 0.3},
+    """Ours with openai/baselines' ``her`` exploration (Gaussian 0.2, random actions with p = 0.3), the
+    defaults the paper's authors' baselines fork kept: the ``ours`` preset before issue 14 (every earlier
+    Ours result in docs/results.md ran with it)."""
+    return _with(ours(task), explore={"noise": "gaussian", "noise_scale": 0.2, "random_eps": 0.3},
                  log={"method": "ours_baselines"})
 
 
@@ -132,8 +135,7 @@ def bc(task: str) -> Config:
     return _with(
         ours(task),
         her={"k": 0.0},
-        # no weight decay: a plain regression (its sweep is over network sizes and learning rates)
-        agent={"lambda_rl": 0.0, "lambda_bc": 1.0, "q_filter": False, "bc_reduction": "mean", "weight_decay": 0.0},
+        agent={"lambda_rl": 0.0, "lambda_bc": 1.0, "q_filter": False, "bc_reduction": "mean"},
         train={"collect": False, "epochs": 20, "cycles": 10},
         log={"method": "bc"},
     )
@@ -180,7 +182,7 @@ _DOCS = {
     "paper": "DDPG+HER with the paper's hyperparameters (4x256, batch 1024)",
     "ours-paper": "the paper's method with its hyperparameters (4x256, batch 1024 + 128 demo rows)",
     "ours-resets": "the paper's Ours, Resets: ours + half of the training episodes start from a demo state",
-    "ours-baselines": "the paper's method with baselines' exploration (Gaussian 0.2, p=0.3), no L2",
+    "ours-baselines": "the paper's method with baselines' exploration (Gaussian 0.2, p=0.3)",
 }
 # The paper's stacking comparison (Table 1, Fig. 6-7).
 STACK_METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter")

@@ -568,9 +568,10 @@ def test_method_presets_differ_only_where_the_paper_says():
     assert ours["demo.path"] == "demos/data/pick_and_place_100" and ours["demo.collect_missing"]
     # lambda_bc None: the loss weighs BC by 1/N_D of each batch, which follows --demo.batch-size
     assert (ours["agent.lambda_rl"], ours["agent.lambda_bc"], ours["agent.q_filter"]) == (1e-3, None, True)
-    # the paper's Training Details: uniform +-10 % noise, random actions with p = 0.1, L2 5e-3
+    # the paper's Training Details: uniform +-10 % noise, random actions with p = 0.1; its L2 5e-3 only in
+    # ours-paper (measured to stop learning at the ours presets' budget: docs/results.md, issue 14)
     assert (ours["explore.noise"], ours["explore.noise_scale"], ours["explore.random_eps"]) == ("uniform", 0.1, 0.1)
-    assert ours["agent.weight_decay"] == 5e-3
+    assert ours["agent.weight_decay"] == 0.0 and flatten(cli(["pick-and-place-ours-paper"]))["agent.weight_decay"] == 5e-3
     her = flatten(cli(["pick-and-place-her"]))
     expected = {
         "no-bc": {"agent.lambda_rl": 1.0, "agent.lambda_bc": 0.0, "log.method": "no_bc"},
@@ -578,9 +579,9 @@ def test_method_presets_differ_only_where_the_paper_says():
         "no-her": {"her.k": 0.0, "log.method": "no_her"},
         "ours-resets": {"demo.reset_prob": 0.5, "log.method": "ours_resets"},
         "ours-baselines": {"explore.noise": "gaussian", "explore.noise_scale": 0.2, "explore.random_eps": 0.3,
-                           "agent.weight_decay": 0.0, "log.method": "ours_baselines"},
+                           "log.method": "ours_baselines"},
         "bc": {"her.k": 0.0, "agent.lambda_rl": 0.0, "agent.lambda_bc": 1.0, "agent.q_filter": False,
-               "agent.bc_reduction": "mean", "agent.weight_decay": 0.0, "train.collect": False, "train.epochs": 20, "train.cycles": 10,
+               "agent.bc_reduction": "mean", "train.collect": False, "train.epochs": 20, "train.cycles": 10,
                "log.method": "bc"},
     }
     for name, changes in expected.items():
