@@ -3,8 +3,9 @@
 Paper names (Nair et al. 2018, Fig. 3 and 5): ``her`` = "HER", ``ours`` = "Ours", ``bc`` =
 "BC", ``bc-her`` = "BC+HER", ``no-bc`` = "No BC" (demo buffer only), ``no-qfilter`` = "No Q-Filter",
 ``no-her`` = "No HER", ``ours-resets`` = "Ours, Resets" (stacking). ``ours`` and its ablations use the
-paper's exploration (not its L2, measured to stop learning: PAPER_WEIGHT_DECAY); ``ours-baselines`` is Ours with baselines' exploration (the ``ours`` of
-before issue 14). The ``-paper`` presets use the paper's network and batch sizes.
+paper's exploration (not its L2, measured to stop learning: PAPER_WEIGHT_DECAY); ``ours-baselines`` is
+Ours with baselines' exploration (the ``ours`` of before issue 14). The ``-paper`` presets use the
+paper's network and batch sizes, and its L2.
 
 Stacking presets ``stack{N}-{method}`` (N = 2..6, the paper's Table 1) run ``FetchStack{N}-v0``
 (``--env.reward step``: ``FetchStack{N}Step-v0``) with episodes of ``50 * (N - 1)`` steps and the same

@@ -180,7 +180,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
 def flush_denormals() -> None:
     """Treat subnormal floats as zero in this process's CPU math (``torch.set_flush_denormal``). Measured:
     with L2 5e-3 (the paper's, Adam weight_decay) 40-47 % of the critic's hidden weights of a
-    pick-and-place-ours run were subnormal after 10,000 env steps, and its updates ran 3.5x slower
+    ``pick-and-place-ours --agent.weight-decay 5e-3`` run were subnormal after 10,000 env steps, and its updates ran 3.5x slower
     (13.9 -> 3.9 updates/s; docs/performance.md). Values below 1.2e-38 carry nothing a policy needs."""
     torch.set_flush_denormal(True)
 
