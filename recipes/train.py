@@ -344,9 +344,10 @@ def main(cfg: Config) -> dict:
         run_name=cfg.log.run_name or f"{cfg.log.method}-{cfg.env.task}-s{cfg.train.seed}",
         run_id=cfg.log.resume,
     )
+    precision = resolve_precision(cfg.train.precision, cfg.train.device)  # what "auto" means on this machine
     if not cfg.log.resume:
         tags = {"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit(),
-                "precision": resolve_precision(cfg.train.precision, cfg.train.device)}
+                "precision": precision}
         if cfg.log.group:
             tags["group"] = cfg.log.group
         if c.demo_metadata is not None:
@@ -376,7 +377,7 @@ def main(cfg: Config) -> dict:
     steps_at_start, updates_at_start = env_steps, updates
     # seconds of the training loop per part (summary["timing"], time/share/* metrics; bench/train_throughput.py)
     timing = dict.fromkeys(("simulation", "replay_sampling", "update_math", "target_update", "evaluation"), 0.0)
-    autocast = {"float32": None, "bfloat16": torch.bfloat16}[resolve_precision(cfg.train.precision, cfg.train.device)]
+    autocast = {"float32": None, "bfloat16": torch.bfloat16}[precision]
     bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
     batches = iter(c.collector) if c.collector is not None else None
     # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
