@@ -35,7 +35,7 @@ from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
-from torchrl_demo.envs import STACK_TASKS, DemoStateReset, FetchEnv, fetch_reward_fn, make_fetch_env, parse_stack_task
+from torchrl_demo.envs import DEMO_START_KEY, STACK_TASKS, DemoStateReset, FetchEnv, fetch_reward_fn, make_fetch_env, parse_stack_task
 from torchrl_demo.envs.fetch import _stack_spec, register_fetch_envs
 from torchrl_demo.envs.stack_layout import same_world
 from torchrl_demo.modules import GoalExploration, make_actor_critic
@@ -384,14 +384,12 @@ def main(cfg: Config) -> dict:
     learn_from, agent_rows, demo_rows = (
         (c.buffer, cfg.train.batch_size, c.demos) if batches is not None else (c.demos, cfg.demo.batch_size, None)
     )
-    # in-process training env: the demo-state reset transform's counts give the fraction it started
-    reset_counter = c.env.transform if isinstance(getattr(c.env, "transform", None), DemoStateReset) else None
     status = "FAILED"
     try:
         for epoch in bar:
             t_epoch = time.perf_counter()
-            resets_before = (reset_counter.resets, reset_counter.demo_resets) if reset_counter else None
             train_success, terms = [], []
+            demo_starts = episode_starts = 0  # DemoStateReset marks its episodes' first steps (any collector)
             for _ in range(cfg.train.cycles):
                 if batches is not None:
                     # collect: num_envs * episodes_per_env whole episodes with the exploring policy (async: the
@@ -402,6 +400,10 @@ def main(cfg: Config) -> dict:
                     episodes = split_episodes(batch)
                     env_steps += episodes.shape[0]
                     train_success.append(final_step_success(episodes))
+                    if DEMO_START_KEY in episodes.keys():
+                        demo_starts += int(episodes.get(DEMO_START_KEY).sum())
+                        episode_starts += int(episodes.get(("next", "done")).sum())
+                        episodes = episodes.exclude(DEMO_START_KEY)  # a mark, not a part of the transitions
                     # write, then refresh the normalisers from HER-relabelled samples of the new episodes
                     c.buffer.extend(episodes)
                     update_normalizers(c.loss.actor, c.sampler, episodes)
@@ -440,9 +442,8 @@ def main(cfg: Config) -> dict:
                 metrics[name] = mean
             if train_success:
                 metrics["train/success_rate"] = sum(train_success) / len(train_success)
-            if reset_counter is not None and reset_counter.resets > resets_before[0]:
-                metrics["train/demo_reset_fraction"] = (reset_counter.demo_resets - resets_before[1]) / (
-                    reset_counter.resets - resets_before[0])
+            if episode_starts:
+                metrics["train/demo_reset_fraction"] = demo_starts / episode_starts
             history.append(metrics)
             improved = ev["success_rate"] > best
             best = max(best, ev["success_rate"])

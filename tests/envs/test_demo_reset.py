@@ -134,7 +134,23 @@ def test_inside_a_collector_with_automatic_resets(pick_demos):
             first = batch["observation"][:, start]
             dist = (first[:, None] - recorded[None]).abs().amax(-1).amin(-1)
             assert (dist < TOL).all(), dist
+        # and marked so there: the mark is True at the first step of each episode, False elsewhere
+        marks = batch["demo_start"].squeeze(-1)
+        assert marks[:, [0, 50]].all() and marks.sum() == 4
     assert t.resets == t.demo_resets >= 6  # the collector's first reset and its automatic ones
+
+
+def test_marks_only_the_episodes_started_from_demo_states(pick_demos):
+    path, _ = pick_demos
+    t = DemoStateReset.from_demo_set(path, p=0.5, seed=5)
+    env = TransformedEnv(FetchEnv(TASK, num_envs=4, seeds=[1, 2, 3, 4]), t)
+    assert env.observation_spec["demo_start"].shape == (4, 1)
+    g = torch.Generator().manual_seed(0)
+    policy = lambda td: td.set("action", torch.rand(td.batch_size + (4,), generator=g) * 2 - 1)  # noqa: E731
+    rollout = env.rollout(500, policy, break_when_any_done=False)  # 10 episodes per copy, 40 starts
+    marks = rollout["demo_start"].squeeze(-1)
+    assert not marks[:, [s for s in range(500) if s % 50]].any()  # never after a step
+    assert marks.sum() == t.demo_resets and 0 < t.demo_resets < t.resets == 40  # each demo start, no other
 
 
 def test_worker_processes(pick_demos):
@@ -148,6 +164,7 @@ def test_worker_processes(pick_demos):
         assert (dist < TOL).all(), dist
         finals = demos["next", "achieved_goal"][:, -1]
         assert all(any(torch.equal(g, f) for f in finals) for g in out["desired_goal"])
+        assert out["demo_start"].all()  # marked in the workers, seen here
     finally:
         env.close()
 

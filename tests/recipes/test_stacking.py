@@ -80,6 +80,31 @@ def test_resets_to_demo_states_in_training_never_in_evaluation(tmp_path):
         c.collector.shutdown()
 
 
+@pytest.mark.parametrize("collector", ["sync", "async"])
+def test_the_demo_reset_fraction_is_counted_wherever_the_env_runs(tmp_path, collector):
+    """train/demo_reset_fraction comes from the episodes' own marks, so it is there (and exact) when the
+    training env lives in the async collector's worker process too, where this process's transform
+    counts nothing."""
+    import json
+
+    import gymnasium as gym
+
+    from demos.collect import record_episode
+    from torchrl_demo.data.demos import save_demo_set
+
+    env = gym.make("FetchStack2-v0")
+    demos = torch.stack([record_episode(env, RandomActor(i), seed=i)[0] for i in range(2)])
+    env.close()
+    save_demo_set(tmp_path / "d", demos, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
+    cfg = small(cli(["stack2-ours-resets", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
+                     "--train.collector", collector]), tmp_path)
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=2),
+                              train=dataclasses.replace(cfg.train, epochs=2))
+    summary = main(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "runs" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()]
+    assert [r["train/demo_reset_fraction"] for r in rows] == [1.0, 1.0]  # every training episode started at a demo state
+
+
 def test_attention_actor_trains_checkpoints_and_reevaluates(tmp_path):
     cfg = small(cli(["stack4-her"]), tmp_path)
     summary = main(cfg)

@@ -1,7 +1,7 @@
 """Environment factories, goal rewards, resets to demonstration states, and the stacking tasks' ids and
 observation layout."""
 
-from torchrl_demo.envs.demo_reset import DemoStateReset
+from torchrl_demo.envs.demo_reset import DEMO_START_KEY, DemoStateReset
 from torchrl_demo.envs.fetch import FETCH_TASKS, FetchEnv, fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
 from torchrl_demo.envs.stack_layout import (
@@ -21,6 +21,7 @@ from torchrl_demo.envs.stack_layout import (
 )
 
 __all__ = [
+    "DEMO_START_KEY",
     "DemoStateReset",
     "FETCH_TASKS",
     "MAX_STACK_BLOCKS",

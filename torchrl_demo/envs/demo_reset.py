@@ -18,6 +18,14 @@ state. For worker processes, give each worker its own transform (``make_fetch_en
 demo_reset=...)`` does, with one random stream per worker). Never put it on an evaluation env.
 Put it first (innermost) in a chain of transforms: it rewrites the reset's observation and goals
 after the env's reset, so a transform before it would have seen the pre-restore ones.
+
+It marks the episodes it starts: the entry ``"demo_start"`` (bool, ``[*batch, 1]``, in the
+observation spec) is True in a reset's output for each copy started from a demo state and False
+otherwise, and False after every step. In a collector's batch it is therefore True exactly at the
+first step of the episodes that start from a demo state, wherever the env ran (this process, a
+``ParallelEnv``, a collector's worker process or a Ray worker), which is how the recipe counts them
+(``train/demo_reset_fraction``); the counts :attr:`resets` and :attr:`demo_resets` are of this
+process's copy of the transform only.
 """
 
 from __future__ import annotations
@@ -27,11 +35,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torchrl.data import Categorical
 from torchrl.envs.transforms import Transform
 
-__all__ = ["DemoStateReset"]
+__all__ = ["DEMO_START_KEY", "DemoStateReset"]
 
 _ENTRIES = ("observation", "achieved_goal", "desired_goal", "is_success")
+DEMO_START_KEY = "demo_start"  # True at the first step of an episode started from a demo state
 
 
 class DemoStateReset(Transform):
@@ -59,7 +69,7 @@ class DemoStateReset(Transform):
     """
 
     def __init__(self, states: torch.Tensor, final_goals: torch.Tensor, *, p: float, task: str, seed: int = 0):
-        super().__init__(in_keys=[], out_keys=[])
+        super().__init__(in_keys=[], out_keys=[DEMO_START_KEY])
         if not 0.0 <= float(p) <= 1.0:
             raise ValueError(f"DemoStateReset: p must be in [0, 1], got {p!r}.")
         # numpy, not torch: the transform is pickled to worker processes, where torch tensors would
@@ -138,6 +148,24 @@ class DemoStateReset(Transform):
         if parent is not None and getattr(parent, "base_env", None) is not None:
             self._check(self._fetch_env())
 
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[DEMO_START_KEY] = Categorical(
+            2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=observation_spec.device
+        )
+        return observation_spec
+
+    def _marks(self, td: TensorDictBase, rows=()) -> TensorDictBase:
+        mark = torch.zeros((*td.batch_size, 1), dtype=torch.bool, device=td.device)
+        if len(rows):
+            if td.batch_size:
+                mark[torch.as_tensor(rows)] = True
+            else:
+                mark[:] = True
+        return td.set(DEMO_START_KEY, mark)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._marks(next_tensordict)
+
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         env = self._fetch_env()
         n = len(env.gym_envs)
@@ -146,10 +174,10 @@ class DemoStateReset(Transform):
         self.resets += len(reset)
         self.last = []
         if not reset or self.p == 0.0:
-            return tensordict_reset
+            return self._marks(tensordict_reset)
         chosen = [i for i, u in zip(reset, self.rng.random(len(reset))) if u < self.p]
         if not chosen:
-            return tensordict_reset
+            return self._marks(tensordict_reset)
         k = len(chosen)
         episode = self.rng.integers(self.states.shape[0], size=k)
         step = self.rng.integers(self.states.shape[1], size=k)
@@ -160,13 +188,13 @@ class DemoStateReset(Transform):
         if not env.batch_size:  # unbatched: one copy
             for key in _ENTRIES:
                 tensordict_reset.set(key, now.get(key))
-            return tensordict_reset
+            return self._marks(tensordict_reset, chosen)
         rows = torch.as_tensor(chosen)
         for key in _ENTRIES:
             value = tensordict_reset.get(key).clone()
             value[rows] = now.get(key)[rows]
             tensordict_reset.set(key, value)
-        return tensordict_reset
+        return self._marks(tensordict_reset, chosen)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(p={self.p}, task={self.task!r}, episodes={self.states.shape[0]}, "
