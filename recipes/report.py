@@ -24,7 +24,11 @@ Reads every finished run that has ``method`` and ``task`` tags, and writes to ``
   them, so a report never silently falls back to noisy numbers: a run without a re-evaluation
   shows ``n/a``.
 - ``<task>.png``: success vs env steps per method, the median over seeds bold (runs that ended
-  early carry their last value, so they are not dropped) and each seed drawn lightly.
+  early carry their last value, so they are not dropped) and each seed drawn lightly, with an
+  ``x`` where a run was resumed (``--log.resume``).
+- the runs table's **epochs** column: the epochs the run logged (``train/epoch``) and where it was
+  resumed (``resume/<n>/epoch`` tags), e.g. ``1-20, resumed at 12: no gap``; a missing or doubled
+  epoch is named (``missing 13``), so a resumed curve is shown to be whole, not assumed.
 
 Offline runs (``train.collect=False``, the ``bc`` method) use no env steps. Of a sweep, the
 configuration kept per seed is chosen on the *selection* tasks (``reselect/final/success_rate``,
@@ -93,15 +97,33 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         sizes = {m.step: m.value for m in client.get_metric_history(run.info.run_id, "eval/episodes")}
         values = [m.value for m in history]
         best_step = history[values.index(max(values))].step  # best.pt: saved when an epoch beat every earlier one
+        epochs = {m.step: int(m.value) for m in client.get_metric_history(run.info.run_id, "train/epoch")}
+        resumed = sorted(int(v) for k, v in tags.items() if k.startswith("resume/") and k.endswith("/epoch"))
         out[(tags["method"], tags["task"])].append(
             {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
              "offline": run.data.params.get("train.collect") == "False",
              "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
              "steps": [m.step for m in history], "values": [m.value for m in history],
              "eval_episodes": [int(sizes.get(m.step, 0)) for m in history],
+             "epochs": [epochs[m.step] for m in history if m.step in epochs] or None, "resumed_at": resumed,
+             "resumed_steps": [m.step for m in history if epochs.get(m.step) in {e + 1 for e in resumed}],
              "reeval": _reevals(client, run.info.run_id, history[-1].step, best_step)}
         )
     return {key: _choose_offline_per_seed(rs) for key, rs in out.items()}
+
+
+def continuity(epochs: list[int] | None, resumed_at: list[int]) -> str:
+    """The runs table's epochs cell: the logged epochs, where the run was resumed, and whether the
+    curve is whole (each epoch 1..last exactly once) or which epochs are missing or doubled."""
+    if not epochs:
+        return "n/a"
+    where = f", resumed at {', '.join(map(str, resumed_at))}" if resumed_at else ""
+    last = max(epochs)
+    missing = sorted(set(range(1, last + 1)) - set(epochs))
+    doubled = sorted({e for e in epochs if epochs.count(e) > 1})
+    problems = ([f"missing {', '.join(map(str, missing))}"] if missing else []) + (
+        [f"doubled {', '.join(map(str, doubled))}"] if doubled else [])
+    return f"1-{last}{where}: {'; '.join(problems) if problems else 'no gap'}"
 
 
 def _choose_offline_per_seed(runs: list[dict]) -> list[dict]:
@@ -229,8 +251,8 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
         "",
         "Steps: env steps, or updates for offline runs; wall: MLflow start to end (including any pause before a resume).",
         "",
-        "| method | task | seed | run name | run id | steps | final (re-eval) | best.pt (re-eval) | best epoch | last epoch | wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| method | task | seed | run name | run id | steps | final (re-eval) | best.pt (re-eval) | best epoch | last epoch | epochs | wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(r, which):
@@ -241,7 +263,7 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
             lines.append(
                 f"| {method} | {task} | {r['seed']} | {r.get('name', '')} | `{r['run_id']}` | {r['steps'][-1]:,} | "
                 f"{cell(r, 'final')} | {cell(r, 'best')} | {max(r['values']):.2f} | {r['values'][-1]:.2f} | "
-                f"{r.get('wall_s', 0):.0f} |"
+                f"{continuity(r.get('epochs'), r.get('resumed_at', []))} | {r.get('wall_s', 0):.0f} |"
             )
     files = [out / "report.md"]
     for task in tasks:
@@ -258,6 +280,9 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
                 continue
             for r in rs:
                 ax.plot(r["steps"], r["values"], color=color, alpha=0.25, lw=0.8)
+                at = [i for i, step in enumerate(r["steps"]) if step in r.get("resumed_steps", [])]
+                if at:  # the first epoch after each resume
+                    ax.plot([r["steps"][i] for i in at], [r["values"][i] for i in at], "x", color=color, ms=5)
             steps, med = median_curve(rs)
             ax.plot(steps, med, color=color, lw=2, label=f"{method} (median of {len(rs)})")
         ax.axhline(0.9, color="grey", lw=0.5)

@@ -76,6 +76,24 @@ def test_report_tables_are_reevaluated_finals_with_intervals(tmp_path):
     assert len(files) == 2
 
 
+def test_runs_table_shows_resumes_and_gaps(tmp_path):
+    """A run resumed at epoch 3 that logged every epoch once is whole; one that lost an epoch is not."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_experiment("FetchPush-v4")
+    for seed, logged in ((0, [1, 2, 3, 4, 5]), (1, [1, 2, 4, 5])):
+        run_id = log_run("ours", "FetchPush-v4", seed, [0.1 * e for e in logged], final=(0.5, 200))
+        with mlflow.start_run(run_id=run_id):
+            mlflow.set_tags({"resume/count": 1, "resume/1/epoch": 3})  # as Tracker.log_resume writes them
+            for i, e in enumerate(logged):
+                mlflow.log_metric("train/epoch", e, step=(i + 1) * 1000)
+    report_main(["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--group", "g"])
+    lines = (tmp_path / "report" / "report.md").read_text().splitlines()
+    rows = {line.split(" | ")[2]: line for line in lines if line.startswith("| ours | FetchPush-v4 |")}
+    assert "| 1-5, resumed at 3: no gap |" in rows["0"]
+    assert "| 1-5, resumed at 3: missing 3 |" in rows["1"]
+
+
 def test_smoothed_steps_to_threshold():
     noisy = [0.0, 0.9, 0.0, 0.0, 0.0, 0.9, 0.9, 0.9, 0.9, 0.9]
     steps = [(i + 1) * 1000 for i in range(10)]
