@@ -35,7 +35,9 @@ from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
-from torchrl_demo.envs import DEMO_START_KEY, STACK_TASKS, DemoStateReset, FetchEnv, fetch_reward_fn, make_fetch_env, parse_stack_task
+from torchrl_demo.envs import (
+    DEMO_START_KEY, STACK_TASKS, DemoStateReset, FetchEnv, fetch_reward_fn, make_fetch_env, parse_stack_task,
+)
 from torchrl_demo.envs.fetch import _stack_spec, register_fetch_envs
 from torchrl_demo.envs.stack_layout import same_world
 from torchrl_demo.modules import GoalExploration, make_actor_critic
