@@ -405,7 +405,8 @@ def main(cfg: Config) -> dict:
                     if DEMO_START_KEY in episodes.keys():
                         demo_starts += int(episodes.get(DEMO_START_KEY).sum())
                         episode_starts += int(episodes.get(("next", "done")).sum())
-                        episodes = episodes.exclude(DEMO_START_KEY)  # a mark, not a part of the transitions
+                        # a mark, not a part of the transitions: neither it nor its ("next", ...) copy is stored
+                        episodes = episodes.exclude(DEMO_START_KEY, ("next", DEMO_START_KEY))
                     # write, then refresh the normalisers from HER-relabelled samples of the new episodes
                     c.buffer.extend(episodes)
                     update_normalizers(c.loss.actor, c.sampler, episodes)
