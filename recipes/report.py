@@ -99,6 +99,7 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         best_step = history[values.index(max(values))].step  # best.pt: saved when an epoch beat every earlier one
         epochs = {m.step: int(m.value) for m in client.get_metric_history(run.info.run_id, "train/epoch")}
         resumed = sorted(int(v) for k, v in tags.items() if k.startswith("resume/") and k.endswith("/epoch"))
+        first_after_resume = {e + 1 for e in resumed}
         out[(tags["method"], tags["task"])].append(
             {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
              "offline": run.data.params.get("train.collect") == "False",
@@ -106,7 +107,7 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
              "steps": [m.step for m in history], "values": [m.value for m in history],
              "eval_episodes": [int(sizes.get(m.step, 0)) for m in history],
              "epochs": [epochs[m.step] for m in history if m.step in epochs] or None, "resumed_at": resumed,
-             "resumed_steps": [m.step for m in history if epochs.get(m.step) in {e + 1 for e in resumed}],
+             "resumed_steps": [m.step for m in history if epochs.get(m.step) in first_after_resume],
              "reeval": _reevals(client, run.info.run_id, history[-1].step, best_step)}
         )
     return {key: _choose_offline_per_seed(rs) for key, rs in out.items()}

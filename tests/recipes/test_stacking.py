@@ -46,16 +46,22 @@ def small(cfg, tmp_path):
     )
 
 
-def test_resets_to_demo_states_in_training_never_in_evaluation(tmp_path):
+def random_stack2_demos(path, n):
+    """``n`` random-actor FetchStack2-v0 episodes saved as a demo set at ``path``; returns them."""
     import gymnasium as gym
 
     from demos.collect import record_episode
     from torchrl_demo.data.demos import save_demo_set
 
     env = gym.make("FetchStack2-v0")
-    demos = torch.stack([record_episode(env, RandomActor(i), seed=i)[0] for i in range(3)])
+    demos = torch.stack([record_episode(env, RandomActor(i), seed=i)[0] for i in range(n)])
     env.close()
-    save_demo_set(tmp_path / "d", demos, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
+    save_demo_set(path, demos, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
+    return demos
+
+
+def test_resets_to_demo_states_in_training_never_in_evaluation(tmp_path):
+    demos = random_stack2_demos(tmp_path / "d", 3)
     cfg = cli(["stack2-ours-resets", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
                "--eval.num-envs", "4", "--log.out-dir", str(tmp_path / "runs")])
     c = build(cfg)
@@ -87,15 +93,7 @@ def test_the_demo_reset_fraction_is_counted_wherever_the_env_runs(tmp_path, coll
     counts nothing."""
     import json
 
-    import gymnasium as gym
-
-    from demos.collect import record_episode
-    from torchrl_demo.data.demos import save_demo_set
-
-    env = gym.make("FetchStack2-v0")
-    demos = torch.stack([record_episode(env, RandomActor(i), seed=i)[0] for i in range(2)])
-    env.close()
-    save_demo_set(tmp_path / "d", demos, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
+    random_stack2_demos(tmp_path / "d", 2)
     cfg = small(cli(["stack2-ours-resets", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
                      "--train.collector", collector]), tmp_path)
     cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=2),
