@@ -420,6 +420,14 @@ def config_problems(cfg: Config) -> list[str]:
             f"{flag('agent.init_actor')}: method bc_her starts from a BC policy: pass --agent.init-actor "
             "runs/<bc_run_id>/best.pt"
         )
+    # her and bc_her train on their own episodes only: a demo set would be replayed without BC (that is
+    # no-bc), and the run would still be reported as her / bc_her
+    if valid("log.method", "demo.path") and cfg.log.method in ("her", "bc_her") and demo.path is not None:
+        problems.append(
+            f"{flag('demo.path')} {demo.path}: method {cfg.log.method} uses no demonstrations in training (its demo "
+            f"rows would be replayed without BC, the no-bc ablation, under the name {cfg.log.method}); drop "
+            f"{flag('demo.path')}, use a no-bc preset, or name the variant with {flag('log.method')}"
+        )
     if valid("agent.init_actor") and agent.init_actor is not None and not Path(agent.init_actor).is_file():
         problems.append(f"{flag('agent.init_actor')} {agent.init_actor}: no checkpoint at {agent.init_actor}")
     if valid("log.resume", "log.out_dir") and cfg.log.resume is not None and not (

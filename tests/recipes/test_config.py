@@ -132,10 +132,15 @@ def test_rules_between_fields(tmp_path):
     assert problems(train={"updates_per_step": 0.01}, env={"num_envs": 2}) == ""  # 1 per cycle
     assert "--train.buffer-size 99: must hold at least one cycle's episodes (>= 100 transitions)" in problems(
         train={"buffer_size": 99})
-    assert problems(train={"buffer_size": 99, "collect": False}, demo={"path": str(tmp_path)}) == ""
+    assert problems(train={"buffer_size": 99, "collect": False}, demo={"path": str(tmp_path)}, log={"method": "bc"}) == ""
     assert "needs demonstrations: set --demo.path" in problems(agent={"lambda_bc": 0.5})
     assert "train.collect=False (offline BC) needs demonstrations" in problems(train={"collect": False})
     assert "method bc_her starts from a BC policy: pass --agent.init-actor" in problems(log={"method": "bc_her"})
+    # her / bc_her with a demo set would silently be no-bc under their own name
+    her_demos = problems(log={"method": "her"}, agent={"lambda_bc": 0.0}, demo={"path": str(tmp_path)})
+    assert f"--demo.path {tmp_path}: method her uses no demonstrations in training" in her_demos
+    assert problems(log={"method": "her_demos"}, agent={"lambda_bc": 0.0}, demo={"path": str(tmp_path)}) == ""
+    assert problems(log={"method": "her"}, agent={"lambda_bc": 0.0}) == ""
     missing = tmp_path / "missing.pt"
     assert f"--agent.init-actor {missing}: no checkpoint at {missing}" in problems(agent={"init_actor": str(missing)})
     out = tmp_path / "runs"
@@ -151,7 +156,7 @@ def test_a_missing_demo_set_is_made_only_for_the_default_path(tmp_path, monkeypa
     assert not Path(default).exists()
 
     def problems(path, collect_missing):
-        return "\n".join(config_problems(_with(Config(), env={"task": task},
+        return "\n".join(config_problems(_with(Config(), env={"task": task}, log={"method": "no_bc"},
                                                demo={"path": path, "collect_missing": collect_missing})))
 
     # the preset's own default set is made if missing (python -m demos.collect), also spelled differently
