@@ -15,7 +15,8 @@ processes. This command only reads checkpoints (written atomically by the recipe
 separate process while the run is still training.
 
 With ``--log-to-run``, each result is logged to the checkpoint's MLflow run (the run id is the
-checkpoint's directory name) as ``reeval/<final|best>/success_rate``, ``.../episodes`` (``reselect/...``
+checkpoint's directory name) as ``reeval/<final|best>/success_rate``, ``.../episodes`` (stacking tasks also
+``.../blocks_at_goal``, the mean number of blocks at their goals at the final step) (``reselect/...``
 for the selection set), at the checkpoint's env step (its update count for offline runs):
 ``recipes.report`` reads them.
 """
@@ -29,7 +30,7 @@ from pathlib import Path
 from recipes.stats import wilson_interval
 from recipes.tracking import DEFAULT_TRACKING_URI, mlflow_run_id
 from recipes.train import flush_denormals, make_networks
-from torchrl_demo.envs import make_fetch_env
+from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
 from torchrl_demo.objectives import GoalDDPGLoss
 from torchrl_demo.trainers import EVAL_TASKS, SELECTION_TASKS, evaluate, read_checkpoint
 
@@ -68,7 +69,7 @@ def evaluate_checkpoint(
             GoalDDPGLoss(actor, critic).load_state_dict(state["loss"])
         except RuntimeError as err:
             raise ValueError(f"evaluate: {path} does not match the networks its config describes: {err}") from None
-        result = evaluate(env, policy, episodes, config["env.max_episode_steps"])
+        result = evaluate(env, policy, episodes, config["env.max_episode_steps"], reward_fn=fetch_reward_fn(task))
     finally:
         env.close()
     successes = round(result["success_rate"] * result["episodes"])
@@ -83,8 +84,9 @@ def log_result(client, run_id: str, name: str, result: dict) -> None:
     """Logs ``result`` to ``run_id`` under ``<reeval|reselect>/<name>/`` at the checkpoint's step."""
     prefix = f"{PREFIXES[result['tasks']]}/{name}"
     step = (result["updates"] if result["offline"] else result["env_steps"]) or 0
-    for key in ("success_rate", "episodes"):
-        client.log_metric(run_id, f"{prefix}/{key}", float(result[key]), step=int(step))
+    for key in ("success_rate", "episodes", "blocks_at_goal"):
+        if key in result:  # blocks_at_goal: stacking tasks only
+            client.log_metric(run_id, f"{prefix}/{key}", float(result[key]), step=int(step))
 
 
 def _run_id(run_dir: Path, tracking_uri: str) -> str:
@@ -143,6 +145,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(
             f"{path}: {out['task']} success rate {out['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {out['episodes']} "
             f"episodes of the {args.tasks} tasks (epoch {out['epoch']}, {out['env_steps']} env steps)"
+            + (f", {out['blocks_at_goal']:.2f} blocks at their goals at the end" if "blocks_at_goal" in out else "")
         )
         if client is not None:
             stem = path.resolve().stem

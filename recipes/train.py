@@ -423,13 +423,14 @@ def main(cfg: Config) -> dict:
                     # (async: the collector sends them itself when it hands over the next batch, see make_collector)
                     c.collector.update_policy_weights_()
             t_eval = time.perf_counter()
-            ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T)
+            ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, T, reward_fn=c.sampler.reward_fn)
             timing["evaluation"] += time.perf_counter() - t_eval
             elapsed = time.perf_counter() - start
             metrics = {
                 "eval/success_rate": ev["success_rate"],
                 "eval/return": ev["return"],
                 "eval/episodes": ev["episodes"],
+                **({"eval/blocks_at_goal": ev["blocks_at_goal"]} if "blocks_at_goal" in ev else {}),
                 "train/env_steps": env_steps,
                 "train/updates": updates,
                 "train/epoch": epoch + 1,

@@ -675,9 +675,37 @@ def test_evaluate_success_rate_is_exact():
             return TensorDict({"next": {"is_success": success, "reward": torch.zeros(10, steps, 1)}}, [10, steps])
 
     assert evaluate(Fixed(), None, 10, 5)["success_rate"] >= 0.9
+    assert "blocks_at_goal" not in evaluate(Fixed(), None, 10, 5)  # not a stacking reward
     flat = Fixed().rollout(5, None, False).reshape(-1)
     done = torch.zeros(50, 1, dtype=torch.bool)
     done[4::5] = True
     flat.set(("next", "done"), done)
     assert final_step_success(flat) == 0.9
 
+
+
+def test_evaluate_counts_the_blocks_at_their_goals_at_the_final_step():
+    # Stack2 copies ending with 0, 1 and 2 blocks within 5 cm of their goals (mean 1.0); copy 0 had both
+    # blocks at their goals one step before the end, which must not count
+    from tensordict import TensorDict
+
+    from torchrl_demo.envs.rewards import StackReward
+    from torchrl_demo.trainers import evaluate
+
+    class Ending:
+        batch_size = torch.Size([3])
+
+        def rollout(self, steps, policy, break_when_any_done):
+            desired = torch.zeros(3, steps, 6)
+            achieved = torch.ones(3, steps, 6)  # every block 1.7 m from its goal
+            achieved[0, -2] = 0.0
+            achieved[1, -1, :3] = 0.01  # block A 1.7 cm from its goal, B far
+            achieved[2, -1] = 0.02
+            success = torch.zeros(3, steps)
+            success[2, -1] = 1
+            return TensorDict({"next": {"is_success": success, "reward": torch.zeros(3, steps, 1),
+                                        "achieved_goal": achieved, "desired_goal": desired}}, [3, steps])
+
+    out = evaluate(Ending(), None, 3, 4, reward_fn=StackReward(2))
+    assert out["blocks_at_goal"] == 1.0 and out["success_rate"] == 1 / 3
+    assert evaluate(Ending(), None, 2, 4, reward_fn=StackReward(2))["blocks_at_goal"] == 0.5  # first 2 episodes

@@ -221,28 +221,40 @@ def sample_batches(
 
 
 @torch.no_grad()
-def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int) -> dict[str, float | int | list[float]]:
+def evaluate(
+    env: EnvBase, policy, num_episodes: int, max_steps: int, reward_fn=None
+) -> dict[str, float | int | list[float]]:
     """Deterministic episodes on ``env`` (batched: ``env.batch_size`` copies per round).
 
     Success is ``is_success`` at the final step, as baselines' ``test/success_rate``;
     ``outcomes`` lists it per episode (copy-major within each round), for paired comparisons.
+    With a stacking ``reward_fn`` (one with ``within``, :class:`~torchrl_demo.envs.rewards.StackReward`)
+    the result also has ``blocks_at_goal``: the mean number of blocks at their goals at the final
+    step, the partial progress that a success rate of 0 hides (e.g. Stack4 early in training).
     """
     n_par = int(env.batch_size.numel()) if env.batch_size else 1
     rounds = -(-num_episodes // n_par)
-    success, returns = [], []
+    within = getattr(reward_fn, "within", None)
+    success, returns, placed = [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(rounds):
             td = env.rollout(max_steps, policy, break_when_any_done=False)
             # float64: 9 successes of 10 must compare equal to 0.9 (float32 gives 0.89999998)
             success.append(td.get(("next", "is_success"))[..., -1].reshape(-1).double())
             returns.append(td.get(("next", "reward")).reshape(*td.shape, -1).sum((-1, -2)).reshape(-1).double())
+            if within is not None:
+                final = td.get("next")[..., -1]
+                placed.append(within(final.get("achieved_goal"), final.get("desired_goal")).sum(-1).reshape(-1).double())
     success_t = torch.cat(success)[:num_episodes]
-    return {
+    out = {
         "success_rate": float(success_t.mean()),
         "return": float(torch.cat(returns)[:num_episodes].mean()),
         "episodes": int(success_t.numel()),
         "outcomes": success_t.tolist(),
     }
+    if within is not None:
+        out["blocks_at_goal"] = float(torch.cat(placed)[:num_episodes].mean())
+    return out
 
 
 @torch.no_grad()
