@@ -78,6 +78,10 @@ def _reevals(client, run_id: str, final_step: int, best_step: int) -> dict:
         episodes = _at(client, run_id, f"{prefix}/{name}/episodes", step)
         if rate is not None and episodes:
             out[label] = (rate, int(episodes))
+    # stacking tasks: blocks at their goals at the final step (the progress a success rate of 0 hides)
+    blocks = _at(client, run_id, "reeval/final/blocks_at_goal", final_step)
+    if blocks is not None:
+        out["final_blocks"] = blocks
     return out
 
 
@@ -220,10 +224,12 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
         "disjoint selection tasks.",
     ]
     for task in tasks:
+        # stacking: a column of the final policies' blocks at their goals, where recipes.evaluate logged them
+        with_blocks = any("final_blocks" in r["reeval"] for m in methods for r in runs.get((m, task), []))
         lines += ["", f"## {task}", "",
                   "| method | seeds | env steps | final (re-evaluated) | best.pt (re-evaluated) | steps to 0.5 / 0.8 / 0.9 "
-                  "| best epoch (noisy) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| best epoch (noisy) |" + (" blocks at goal, final (median) |" if with_blocks else ""),
+                  "|---|---|---|---|---|---|---|" + ("---|" if with_blocks else "")]
         sizes = {m: sorted({n for r in runs.get((m, task), []) for n in r["eval_episodes"]}) for m in methods}
         for method in methods:
             rs = runs.get((method, task), [])
@@ -239,8 +245,12 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
                 steps = _steps_cell(rs, smooth_episodes)
             # the budget each method had (a table mixing budgets says so here)
             budget = "0" if all(r["offline"] for r in rs) else f"{statistics.median(r['steps'][-1] for r in rs):,.0f}"
+            blocks = ""
+            if with_blocks:
+                have = [r["reeval"]["final_blocks"] for r in rs if "final_blocks" in r["reeval"]]
+                blocks = (f" {statistics.median(have):.2f} ({len(have)} of {len(rs)} runs) |" if have else " n/a |")
             lines.append(f"| {method} | {len(rs)} | {budget} | {_headline(rs, 'final')} | {_headline(rs, 'best')} | {steps} "
-                         f"| {noisy:.2f} |")
+                         f"| {noisy:.2f} |{blocks}")
         varied = {m: s for m, s in sizes.items() if s}
         if len({tuple(s) for s in varied.values()}) > 1:
             lines += ["", "Per-epoch evaluation sizes differ between methods ("

@@ -135,3 +135,27 @@ def test_intervals():
 def test_empty_store_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="no finished runs"):
         report_main(["--tracking-uri", f"sqlite:///{tmp_path}/empty.db", "--out", str(tmp_path / "r")])
+
+
+def test_stacking_tasks_get_a_blocks_at_goal_column(tmp_path):
+    """Where recipes.evaluate logged reeval/final/blocks_at_goal (stacking), the task's table shows its
+    median per method; a run without it is counted as missing, and other tasks keep their columns."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_experiment("stack")
+    task = "FetchStack4Step-v0"
+    for seed, blocks in ((0, 1.5), (1, 0.5), (2, 2.0)):
+        rid = log_run("ours_resets", task, seed, [0.0, 0.0], final=(0.0, 200), best=(0.0, 200))
+        with mlflow.start_run(run_id=rid):
+            mlflow.log_metric("reeval/final/blocks_at_goal", blocks, step=2000)
+    rid = log_run("ours", task, 0, [0.0, 0.0], final=(0.0, 200))
+    with mlflow.start_run(run_id=rid):
+        mlflow.log_metric("reeval/final/blocks_at_goal", 3.0, step=1000)  # before its last epoch: stale
+    log_run("ours", "FetchPush-v4", 0, [0.5, 0.9], final=(0.9, 200))
+    report_main(["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--group", "g"])
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert row(text, "ours_resets").endswith("| 1.50 (3 of 3 runs) |")
+    push, stack = text.split("## FetchPush-v4")[1].split(f"## {task}")  # tasks in sorted order
+    stack = stack.split("## Runs")[0]
+    assert next(ln for ln in stack.splitlines() if ln.startswith("| ours |")).endswith("| n/a |")
+    assert "blocks at goal" in stack and "blocks at goal" not in push
