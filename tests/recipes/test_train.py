@@ -683,7 +683,6 @@ def test_evaluate_success_rate_is_exact():
     assert final_step_success(flat) == 0.9
 
 
-
 def test_evaluate_counts_the_blocks_at_their_goals_at_the_final_step():
     # Stack2 copies ending with 0, 1 and 2 blocks within 5 cm of their goals (mean 1.0); copy 0 had both
     # blocks at their goals one step before the end, which must not count
