@@ -310,16 +310,9 @@ def ray_cluster(store):
 @pytest.fixture(scope="module")
 def stacking(store):
     """A 2-block stacking build: the step reward, the attention actor, resets to demonstration states."""
-    import gymnasium as gym
+    from tests.recipes.test_stacking import random_stack2_demos
 
-    from demos.collect import record_episode
-    from tests.envs.test_demo_reset import RandomActor
-    from torchrl_demo.data.demos import save_demo_set
-
-    env = gym.make("FetchStack2-v0")
-    episodes = torch.stack([record_episode(env, RandomActor(i), seed=i)[0] for i in range(2)])
-    env.close()
-    save_demo_set(store / "stack2_demos", episodes, task="FetchStack2-v0", generator={"name": "random"}, seed=0)
+    random_stack2_demos(store / "stack2_demos", 2)
     cfg = _with(custom_config(store), env={"task": "FetchStack2-v0", "reward": "step", "num_envs": 2},
                 agent={"actor": "attention", "clip_target": True},
                 demo={"path": str(store / "stack2_demos"), "reset_prob": 0.5},
