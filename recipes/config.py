@@ -63,6 +63,15 @@ class AgentConfig:
     """Adam learning rate of the critic."""
     weight_decay: float = 0.0
     """L2 weight regularisation (Adam weight_decay) on both networks (the paper: 5e-3)."""
+    critic_weight_decay: float | None = None
+    """L2 weight regularisation of the critic alone; None: agent.weight_decay (docs/differences.md)."""
+    critics: int = 1
+    """Q-networks in the critic: 1 (the paper's DDPG) or 2 for clipped double Q (TD3): targets, the actor's
+    Q(s, pi(s)) and both sides of the Q-filter use the minimum of the networks."""
+    critic_layer_norm: bool = False
+    """LayerNorm in the critic's hidden layers (Linear-LayerNorm-ReLU, as RLPD's and RFCL's critics)."""
+    q_filter_margin: float = 0.0
+    """Clone a demo action where Q(s, a) + margin > Q(s, pi(s)); 0: the paper's strict Q-filter."""
     action_l2: float = 1.0
     """Weight of the actor's action penalty mean ((pi - centre) / half-range)^2 (baselines' (pi / max_u)^2)."""
     clip_target: bool = True
@@ -295,6 +304,9 @@ RANGES: dict[str, Range] = {
     "agent.actor_lr": _POSITIVE,
     "agent.critic_lr": _POSITIVE,
     "agent.weight_decay": _COUNT0,
+    "agent.critic_weight_decay": _COUNT0,
+    "agent.critics": Range(1, 2),
+    "agent.q_filter_margin": _COUNT0,
     "agent.action_l2": _COUNT0,
     "agent.norm_eps": _POSITIVE,
     "agent.norm_clip": _POSITIVE,

@@ -64,6 +64,7 @@ def evaluate_checkpoint(
         policy, actor, critic = make_networks(
             env, hidden=tuple(config["agent.hidden"]), norm_eps=config["agent.norm_eps"],
             norm_clip=config["agent.norm_clip"], task=task, actor=config.get("agent.actor"),
+            critics=config.get("agent.critics", 1), critic_layer_norm=config.get("agent.critic_layer_norm", False),
         )
         try:
             GoalDDPGLoss(actor, critic).load_state_dict(state["loss"])

@@ -84,7 +84,8 @@ def actor_kind(task: str, actor: str | None) -> str:
     return "attention" if task in STACK_TASKS and parse_stack_task(task)[0] >= 4 else "mlp"
 
 
-def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float, task: str, actor: str | None = None):
+def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float, task: str, actor: str | None = None,
+                  critics: int = 1, critic_layer_norm: bool = False):
     """``(policy, actor, critic)`` sized from ``env``'s specs (observation, goal, action bounds), with the
     actor network :func:`actor_kind` gives for ``task``."""
     obs_spec, action_spec = env.observation_spec_unbatched, env.action_spec_unbatched
@@ -93,6 +94,7 @@ def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float, ta
         obs_spec["observation"].shape[-1], obs_spec["desired_goal"].shape[-1],
         action_spec.space.low, action_spec.space.high, hidden=hidden, norm_eps=norm_eps, norm_clip=norm_clip,
         actor=kind, n_blocks=parse_stack_task(task)[0] if kind == "attention" else None,
+        critics=critics, critic_layer_norm=critic_layer_norm,
     )
 
 
@@ -126,7 +128,8 @@ def build(cfg: Config, segment: int = 0) -> Components:
     eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=seeds.env_seeds("eval_env", cfg.eval.num_envs, segment))
     policy, actor, critic = make_networks(
         env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip,
-        task=cfg.env.task, actor=cfg.agent.actor,
+        task=cfg.env.task, actor=cfg.agent.actor, critics=cfg.agent.critics,
+        critic_layer_norm=cfg.agent.critic_layer_norm,
     )
     policy.to(cfg.train.device)  # the actor and critic share the normalisers; the critic is moved with the loss
     action_spec = env.action_spec_unbatched
@@ -151,10 +154,12 @@ def build(cfg: Config, segment: int = 0) -> Components:
         lambda_rl=cfg.agent.lambda_rl,
         lambda_bc=cfg.agent.lambda_bc,
         q_filter=cfg.agent.q_filter,
+        q_filter_margin=cfg.agent.q_filter_margin,
         bc_reduction=cfg.agent.bc_reduction,
     ).to(cfg.train.device)
     optim = DDPGOptimizers.adam(
-        loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay
+        loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay,
+        critic_weight_decay=cfg.agent.critic_weight_decay,
     )
     sampler = HERSampler(reward_fn, strategy=cfg.her.strategy, k=cfg.her.k)
     buffer = TensorDictReplayBuffer(

@@ -3,9 +3,9 @@
 from torchrl_demo.modules.attention import BlockAttentionNet
 
 from torchrl_demo.modules.exploration import NOISE_TYPES, GoalExploration
-from torchrl_demo.modules.networks import GoalActor, GoalCritic, make_actor_critic, mlp
+from torchrl_demo.modules.networks import GoalActor, GoalCritic, QEnsemble, make_actor_critic, mlp
 from torchrl_demo.modules.normalizer import RunningNormalizer
 
 __all__ = [
     "BlockAttentionNet",
-    "GoalActor", "GoalCritic", "GoalExploration", "NOISE_TYPES", "RunningNormalizer", "make_actor_critic", "mlp"]
+    "GoalActor", "GoalCritic", "GoalExploration", "QEnsemble", "NOISE_TYPES", "RunningNormalizer", "make_actor_critic", "mlp"]

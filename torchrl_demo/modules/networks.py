@@ -10,17 +10,39 @@ from torch import nn
 
 from torchrl_demo.modules.normalizer import RunningNormalizer
 
-__all__ = ["mlp", "GoalActor", "GoalCritic", "make_actor_critic"]
+__all__ = ["mlp", "GoalActor", "GoalCritic", "QEnsemble", "make_actor_critic"]
 
 
-def mlp(in_dim: int, out_dim: int, hidden: Sequence[int]) -> nn.Sequential:
-    """``Linear-ReLU`` blocks of widths ``hidden`` followed by a linear output layer."""
+def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], *, layer_norm: bool = False) -> nn.Sequential:
+    """``Linear-ReLU`` blocks of widths ``hidden`` followed by a linear output layer;
+    ``layer_norm=True``: ``Linear-LayerNorm-ReLU`` blocks (RLPD's and RFCL's critics, against value
+    over-estimation on actions away from the data)."""
     layers: list[nn.Module] = []
     for width in hidden:
-        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        layers += [nn.Linear(in_dim, width), *([nn.LayerNorm(width)] if layer_norm else []), nn.ReLU()]
         in_dim = width
     layers.append(nn.Linear(in_dim, out_dim))
     return nn.Sequential(*layers)
+
+
+class QEnsemble(nn.Module):
+    """Independent Q-networks on the same input, their outputs side by side: ``[..., len(nets)]``
+    (two for clipped double Q: :class:`~torchrl_demo.objectives.GoalDDPGLoss` takes the minimum).
+
+    Example:
+        >>> q = QEnsemble([mlp(5, 1, (8,)), mlp(5, 1, (8,))])
+        >>> q(torch.zeros(3, 5)).shape
+        torch.Size([3, 2])
+    """
+
+    def __init__(self, nets: Sequence[nn.Module]):
+        super().__init__()
+        if len(nets) < 2:
+            raise ValueError(f"QEnsemble: needs at least 2 networks, got {len(nets)}.")
+        self.nets = nn.ModuleList(nets)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([net(x) for net in self.nets], -1)
 
 
 class _ActionScale(nn.Module):
@@ -55,7 +77,8 @@ class GoalActor(nn.Module):
 
 
 class GoalCritic(nn.Module):
-    """``Q(s, g, a) = net([norm_o(s), norm_g(g), (a - center) / half_range])``, shape ``[..., 1]``."""
+    """``Q(s, g, a) = net([norm_o(s), norm_g(g), (a - center) / half_range])``, shape ``[..., 1]``
+    (``[..., n]`` when ``net`` is a :class:`QEnsemble` of n networks)."""
 
     def __init__(self, net: nn.Module, obs_norm: RunningNormalizer, goal_norm: RunningNormalizer, scale: _ActionScale):
         super().__init__()
@@ -89,6 +112,8 @@ def make_actor_critic(
     norm_clip: float = 5.0,
     actor: str = "mlp",
     n_blocks: int | None = None,
+    critics: int = 1,
+    critic_layer_norm: bool = False,
     observation_key: str = "observation",
     goal_key: str = "desired_goal",
     action_key: str = "action",
@@ -100,6 +125,9 @@ def make_actor_critic(
     (:class:`~torchrl_demo.modules.attention.BlockAttentionNet`; ``hidden`` then sizes the critic
     only). Either way the actor is a :class:`GoalActor` (normalisers, ``tanh`` and action scale,
     target copies, checkpoints, BC: all the same).
+
+    ``critics=2``: the critic is a :class:`QEnsemble` of two MLPs (clipped double Q, as TD3);
+    ``critic_layer_norm``: LayerNorm in the critic's hidden layers (:func:`mlp`).
 
     Returns ``(policy, actor, critic)``: ``policy`` is the actor as a ``TensorDictModule``
     (``[observation, desired_goal] -> action``) for envs and collectors; ``actor``/``critic`` are
@@ -126,6 +154,9 @@ def make_actor_critic(
     else:
         raise ValueError(f"make_actor_critic: actor must be 'mlp' or 'attention', got {actor!r}.")
     actor = GoalActor(actor_net, obs_norm, goal_norm, scale)
-    critic = GoalCritic(mlp(obs_dim + goal_dim + action_dim, 1, hidden), obs_norm, goal_norm, scale)
+    if critics < 1:
+        raise ValueError(f"make_actor_critic: critics must be >= 1, got {critics!r}.")
+    q_nets = [mlp(obs_dim + goal_dim + action_dim, 1, hidden, layer_norm=critic_layer_norm) for _ in range(critics)]
+    critic = GoalCritic(q_nets[0] if critics == 1 else QEnsemble(q_nets), obs_norm, goal_norm, scale)
     policy = TensorDictModule(actor, in_keys=[observation_key, goal_key], out_keys=[action_key])
     return policy, actor, critic

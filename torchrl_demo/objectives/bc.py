@@ -23,15 +23,20 @@ __all__ = ["q_filter", "bc_loss", "q_filtered_bc", "QFilteredBCLoss"]
 Reduction = Literal["sum", "mean"]
 
 
-def q_filter(q_demo_action: torch.Tensor, q_policy_action: torch.Tensor) -> torch.Tensor:
-    """``1[Q(s, a_demo) > Q(s, pi(s))]`` per row (bool, no gradient): clone the demonstrator only
-    where the critic rates its action above the actor's (paper, eq. "Q-Filter")."""
+def q_filter(q_demo_action: torch.Tensor, q_policy_action: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+    """``1[Q(s, a_demo) + margin > Q(s, pi(s))]`` per row (bool, no gradient): clone the demonstrator
+    only where the critic rates its action above the actor's (paper, eq. "Q-Filter"; ``margin=0``);
+    a ``margin > 0`` also clones where the actor's value exceeds the demonstrator's by less than it."""
     if q_demo_action.shape != q_policy_action.shape:
         raise ValueError(
             f"q_filter: Q(s, a) and Q(s, pi(s)) must have the same shape, got {tuple(q_demo_action.shape)} "
             f"and {tuple(q_policy_action.shape)}."
         )
-    return (q_demo_action.detach() > q_policy_action.detach()).reshape(q_demo_action.shape[0], -1).any(-1)
+    if margin < 0:
+        raise ValueError(f"q_filter: margin must be >= 0, got {margin!r}.")
+    keep = q_demo_action.detach() + margin > q_policy_action.detach() if margin else (
+        q_demo_action.detach() > q_policy_action.detach())
+    return keep.reshape(q_demo_action.shape[0], -1).any(-1)
 
 
 def _squared_error(policy_action: torch.Tensor, demo_action: torch.Tensor) -> torch.Tensor:
@@ -73,12 +78,15 @@ def q_filtered_bc(
     lambda_bc: float | None = None,
     use_q_filter: bool = True,
     reduction: Reduction = "sum",
+    margin: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """The weighted BC term on demo rows only, and its detached diagnostics.
 
     ``loss_bc = lambda_bc * sum_i ||pi(s_i) - a_i||^2 * 1[Q(s_i, a_i) > Q(s_i, pi(s_i))]``
     (``reduction="sum"``, the paper and baselines) or ``lambda_bc * mean`` of the same over the
     accepted rows (``reduction="mean"``; 0 when none is accepted). The mask has no gradient.
+
+    ``margin``: the filter's :func:`q_filter` margin (0: the paper's strict comparison).
 
     ``lambda_bc=None`` (default) normalises per demo row once: ``1 / N_D`` (N_D = the demo rows
     given, the paper's weight) for the sum; 1 for the mean, which is already per row.
@@ -96,7 +104,7 @@ def q_filtered_bc(
     if use_q_filter:
         if q_demo_action is None or q_policy_action is None:
             raise ValueError("q_filtered_bc: the Q-filter needs Q(s, a_demo) and Q(s, pi(s)).")
-        keep = q_filter(q_demo_action, q_policy_action)
+        keep = q_filter(q_demo_action, q_policy_action, margin)
     else:
         keep = torch.ones(n, dtype=torch.bool, device=policy_action.device)
     per_row = _squared_error(policy_action, demo_action)

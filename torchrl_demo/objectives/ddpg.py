@@ -41,6 +41,13 @@ class GoalDDPGLoss(LossModule):
     stays the MSE over all rows, demos included. As in TorchRL, the quantity to back-propagate is
     the sum of the ``loss_*`` entries.
 
+    Clipped double Q (TD3; Fujimoto et al. 2018): with a critic of several Q-networks
+    (:class:`~torchrl_demo.modules.QEnsemble`, ``make_actor_critic(..., critics=2)``) the target
+    is the minimum of the target critics, ``loss_value`` is the sum of each network's MSE, and the
+    actor's ``Q(s, pi(s))`` and the Q-filter's both values are the minimum too, so the filter
+    compares the demonstration with the actor under the same pessimistic estimate. (TD3 uses the
+    first network for the actor; the minimum here keeps the actor loss and the filter on one value.)
+
     Targets are explicit copies of the networks (sharing the normalisers); update them with
     :meth:`update_targets` (``polyak = 0.95`` is baselines', i.e. TorchRL's ``tau = 0.05``).
 
@@ -71,6 +78,7 @@ class GoalDDPGLoss(LossModule):
         lambda_bc: weight of the behaviour-cloning sum over demo rows; None (default): 1 / N_D
             (the paper's; 1 with ``bc_reduction="mean"``); 0: no BC term and no demo mask needed.
         q_filter: clone only demo rows where ``Q(s, a) > Q(s, pi(s))``.
+        q_filter_margin: clone where ``Q(s, a) + margin > Q(s, pi(s))`` (0: the paper's filter).
         bc_reduction: "sum" over the accepted demo rows (paper) or "mean" over them.
     """
 
@@ -113,6 +121,7 @@ class GoalDDPGLoss(LossModule):
         lambda_rl: float = 1.0,
         lambda_bc: float | None = None,
         q_filter: bool = True,
+        q_filter_margin: float = 0.0,
         bc_reduction: Reduction = "sum",
     ):
         super().__init__()
@@ -141,6 +150,9 @@ class GoalDDPGLoss(LossModule):
         if bc_reduction not in ("sum", "mean"):
             raise ValueError(f"GoalDDPGLoss: bc_reduction must be 'sum' or 'mean', got {bc_reduction!r}.")
         self.bc_reduction = bc_reduction
+        if q_filter_margin < 0:
+            raise ValueError(f"GoalDDPGLoss: q_filter_margin must be >= 0, got {q_filter_margin!r}.")
+        self.q_filter_margin = float(q_filter_margin)
 
     @property
     def uses_bc(self) -> bool:
@@ -167,7 +179,8 @@ class GoalDDPGLoss(LossModule):
         with torch.no_grad():
             obs_next = td.get(self._next(k.observation))
             goal_next = td.get(self._next(k.desired_goal))
-            q_next = self.target_critic(obs_next, goal_next, self.target_actor(obs_next, goal_next))
+            # clipped double Q: the smallest of the target critics' values (one critic: itself)
+            q_next = self.target_critic(obs_next, goal_next, self.target_actor(obs_next, goal_next)).amin(-1, keepdim=True)
             reward = td.get(k.reward).reshape(q_next.shape)
             not_terminal = (~td.get(k.terminated).reshape(q_next.shape).bool()).to(q_next.dtype)
             target = reward + self.gamma * not_terminal * q_next
@@ -181,7 +194,7 @@ class GoalDDPGLoss(LossModule):
         obs, goal = td.get(k.observation), td.get(k.desired_goal)
         pi = self.actor(obs, goal)
         frozen = {name: p.detach() for name, p in self.critic.named_parameters()}
-        q_pi = functional_call(self.critic, frozen, (obs, goal, pi), strict=False)
+        q_pi = functional_call(self.critic, frozen, (obs, goal, pi), strict=False).amin(-1, keepdim=True)
         return pi, q_pi
 
     def forward(self, td: TensorDictBase) -> TensorDict:
@@ -194,7 +207,9 @@ class GoalDDPGLoss(LossModule):
         if target is None:
             target = self.value_target(td)
         q = self.critic(td.get(k.observation), td.get(k.desired_goal), td.get(k.action))
-        loss_value = (target - q).pow(2).mean()
+        # one MSE per critic, summed (TD3); with one critic the plain MSE
+        loss_value = (target - q).pow(2).mean() if q.shape[-1] == 1 else (target - q).pow(2).mean(0).sum()
+        q = q.amin(-1, keepdim=True)  # what the filter and the diagnostics compare: the pessimistic value
         pi, q_pi = self.actor_terms(td)
         scaled = (pi - self.actor.scale.center) / self.actor.scale.half_range
         out = {
@@ -222,6 +237,7 @@ class GoalDDPGLoss(LossModule):
         out = q_filtered_bc(
             pi[demo], td.get(k.action)[demo], None if q is None else q[demo], None if q_pi is None else q_pi[demo],
             lambda_bc=self.lambda_bc, use_q_filter=self.q_filter, reduction=self.bc_reduction,
+            margin=self.q_filter_margin,
         )
         out["demo_rows"] = demo.sum().to(torch.float32)
         return out

@@ -46,11 +46,14 @@ class DDPGOptimizers:
     critic: torch.optim.Optimizer
 
     @classmethod
-    def adam(cls, loss: GoalDDPGLoss, *, actor_lr: float, critic_lr: float, weight_decay: float = 0.0):
-        """Adam on the online networks' weights only (targets and normalisers are not trained)."""
+    def adam(cls, loss: GoalDDPGLoss, *, actor_lr: float, critic_lr: float, weight_decay: float = 0.0,
+             critic_weight_decay: float | None = None):
+        """Adam on the online networks' weights only (targets and normalisers are not trained);
+        ``critic_weight_decay`` None: ``weight_decay`` on both networks."""
+        critic_wd = weight_decay if critic_weight_decay is None else critic_weight_decay
         return cls(
             torch.optim.Adam(loss.actor.net.parameters(), lr=actor_lr, weight_decay=weight_decay, fused=True),
-            torch.optim.Adam(loss.critic.net.parameters(), lr=critic_lr, weight_decay=weight_decay, fused=True),
+            torch.optim.Adam(loss.critic.net.parameters(), lr=critic_lr, weight_decay=critic_wd, fused=True),
         )
 
     def state_dict(self) -> dict:
