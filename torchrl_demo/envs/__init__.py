@@ -1,6 +1,7 @@
 """Environment factories, goal rewards, resets to demonstration states, and the stacking tasks' ids and
 observation layout."""
 
+from torchrl_demo.envs.curriculum import DEMO_SOURCE_KEY, ReverseCurriculum, curriculum_outcomes
 from torchrl_demo.envs.demo_reset import DEMO_START_KEY, DemoStateReset
 from torchrl_demo.envs.fetch import FETCH_TASKS, FetchEnv, fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
@@ -21,8 +22,11 @@ from torchrl_demo.envs.stack_layout import (
 )
 
 __all__ = [
+    "DEMO_SOURCE_KEY",
     "DEMO_START_KEY",
     "DemoStateReset",
+    "ReverseCurriculum",
+    "curriculum_outcomes",
     "FETCH_TASKS",
     "MAX_STACK_BLOCKS",
     "STACK_BLOCK_DIM",

@@ -35,8 +35,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Categorical
+from torchrl.data import Categorical, Unbounded
 from torchrl.envs.transforms import Transform
+
+from torchrl_demo.envs.curriculum import DEMO_SOURCE_KEY, ReverseCurriculum
 
 __all__ = ["DEMO_START_KEY", "DemoStateReset"]
 
@@ -60,6 +62,13 @@ class DemoStateReset(Transform):
             another task is an error.
         seed: seed of the transform's own random stream (``numpy.random.Generator``: which copies,
             episodes and steps).
+        curriculum: a :class:`~torchrl_demo.envs.ReverseCurriculum` over these demonstrations: a
+            demo start is at the demonstration's current start step instead of a uniform one, and
+            the transform records the outcome of each such episode (``is_success`` at its last
+            step) into it. It also writes :data:`~torchrl_demo.envs.curriculum.DEMO_SOURCE_KEY`,
+            ``(demonstration, step)`` (int64 ``[*batch, 2]``) at each episode's first step,
+            ``(-1, -1)`` elsewhere, so a learner can follow the schedule from collected batches.
+            None (default): the paper's uniform choice.
 
     Attributes:
         resets, demo_resets: counts of copies reset so far, and of those started from a demo state.
@@ -68,8 +77,9 @@ class DemoStateReset(Transform):
     Build it from a demo set directory with :meth:`from_demo_set`.
     """
 
-    def __init__(self, states: torch.Tensor, final_goals: torch.Tensor, *, p: float, task: str, seed: int = 0):
-        super().__init__(in_keys=[], out_keys=[DEMO_START_KEY])
+    def __init__(self, states: torch.Tensor, final_goals: torch.Tensor, *, p: float, task: str, seed: int = 0,
+                 curriculum: ReverseCurriculum | None = None):
+        super().__init__(in_keys=[], out_keys=[DEMO_START_KEY] + ([DEMO_SOURCE_KEY] if curriculum is not None else []))
         if not 0.0 <= float(p) <= 1.0:
             raise ValueError(f"DemoStateReset: p must be in [0, 1], got {p!r}.")
         # numpy, not torch: the transform is pickled to worker processes, where torch tensors would
@@ -84,16 +94,26 @@ class DemoStateReset(Transform):
         if not (np.isfinite(states).all() and np.isfinite(final_goals).all()):
             raise ValueError("DemoStateReset: the demonstration states or goals hold NaN or inf values.")
         self.states, self.final_goals = states, final_goals
+        if curriculum is not None and (curriculum.num_demos != states.shape[0] or (curriculum.lengths != states.shape[1]).any()):
+            raise ValueError(
+                f"DemoStateReset: the curriculum is over {curriculum.num_demos} demonstrations of lengths "
+                f"{sorted(set(curriculum.lengths.tolist()))}, the states are {states.shape[0]} of {states.shape[1]}."
+            )
+        self.curriculum = curriculum
+        self._source: np.ndarray | None = None  # per copy: (demo, step) its episode started from, or -1
         self.p, self.task, self.seed = float(p), str(task), int(seed)
         self.rng = np.random.default_rng(self.seed)
         self.resets = self.demo_resets = 0
         self.last: list[tuple[int, int, int]] = []
 
     @classmethod
-    def from_demo_set(cls, path: str | Path, *, p: float, seed: int = 0, task: str | None = None) -> "DemoStateReset":
+    def from_demo_set(cls, path: str | Path, *, p: float, seed: int = 0, task: str | None = None,
+                      num_episodes: int | None = None, curriculum: dict | None = None) -> "DemoStateReset":
         """The transform over the demo set at ``path`` (validated by
         :func:`~torchrl_demo.data.demos.load_demo_set`; it must hold simulator states). ``task``,
-        if given, must be the set's task."""
+        if given, must be the set's task. ``num_episodes``: the set's first episodes only (None:
+        all). ``curriculum``: the keyword arguments of a :class:`ReverseCurriculum` over them
+        (``step_size``, ``window``, ``threshold``); None: uniform starts."""
         from torchrl_demo.data.demos import DemoSetError, load_demo_set
 
         episodes, metadata = load_demo_set(path, task=task)
@@ -102,13 +122,24 @@ class DemoStateReset(Transform):
                 f"{Path(path) / 'metadata.json'}: this demo set has no simulator states (has_sim_state is false); "
                 "resets to demonstration states need a set recorded by demos.collect."
             )
+        if num_episodes is not None:
+            if num_episodes < 1:
+                raise ValueError(f"DemoStateReset.from_demo_set: num_episodes must be >= 1, got {num_episodes}.")
+            episodes = episodes[:num_episodes]
         states = torch.cat([episodes.get("sim_state"), episodes.get(("next", "sim_state"))[:, -1:]], 1)
-        return cls(states, episodes.get(("next", "achieved_goal"))[:, -1], p=p, task=metadata["task"], seed=seed)
+        schedule = None if curriculum is None else ReverseCurriculum(
+            states.shape[1], num_demos=states.shape[0], **curriculum)
+        return cls(states, episodes.get(("next", "achieved_goal"))[:, -1], p=p, task=metadata["task"], seed=seed,
+                   curriculum=schedule)
 
     def for_worker(self, worker: int) -> "DemoStateReset":
-        """A copy with the same demonstrations and its own random stream (one per worker process)."""
+        """A copy with the same demonstrations and its own random stream (one per worker process);
+        the curriculum is copied too (each copy then follows the episodes it runs)."""
+        import copy
+
         seed = int(np.random.SeedSequence(self.seed, spawn_key=(int(worker),)).generate_state(1, np.uint64)[0] >> 1)
-        return type(self)(self.states, self.final_goals, p=self.p, task=self.task, seed=seed)
+        return type(self)(self.states, self.final_goals, p=self.p, task=self.task, seed=seed,
+                          curriculum=copy.deepcopy(self.curriculum))
 
     def _fetch_env(self):
         from torchrl_demo.envs.fetch import FetchEnv
@@ -152,18 +183,40 @@ class DemoStateReset(Transform):
         observation_spec[DEMO_START_KEY] = Categorical(
             2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=observation_spec.device
         )
+        if self.curriculum is not None:
+            observation_spec[DEMO_SOURCE_KEY] = Unbounded(
+                shape=(*observation_spec.shape, 2), dtype=torch.int64, device=observation_spec.device
+            )
         return observation_spec
 
-    def _marks(self, td: TensorDictBase, rows=()) -> TensorDictBase:
+    def _marks(self, td: TensorDictBase, rows=(), sources=None) -> TensorDictBase:
         mark = torch.zeros((*td.batch_size, 1), dtype=torch.bool, device=td.device)
         if len(rows):
             if td.batch_size:
                 mark[torch.as_tensor(rows)] = True
             else:
                 mark[:] = True
-        return td.set(DEMO_START_KEY, mark)
+        td.set(DEMO_START_KEY, mark)
+        if self.curriculum is not None:
+            source = torch.full((*td.batch_size, 2), -1, dtype=torch.int64, device=td.device)
+            if len(rows):
+                values = torch.as_tensor(np.asarray(sources), dtype=torch.int64)
+                if td.batch_size:
+                    source[torch.as_tensor(rows)] = values
+                else:
+                    source[:] = values[0]
+            td.set(DEMO_SOURCE_KEY, source)
+        return td
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.curriculum is not None and self._source is not None:
+            # the outcome of each episode that ends here and started from a demo state, in copy order
+            done = next_tensordict.get("done").reshape(-1).tolist()
+            success = next_tensordict.get("is_success").reshape(-1).tolist()
+            for i, (d, ok) in enumerate(zip(done, success)):
+                if d and self._source[i, 0] >= 0:
+                    self.curriculum.record(self._source[i, 0], self._source[i, 1], bool(ok))
+                    self._source[i] = -1
         return self._marks(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -173,29 +226,41 @@ class DemoStateReset(Transform):
         reset = list(range(n)) if mask is None else mask.reshape(n, -1).any(-1).nonzero().reshape(-1).tolist()
         self.resets += len(reset)
         self.last = []
+        if self._source is None:
+            self._source = np.full((n, 2), -1, dtype=np.int64)
+        self._source[reset] = -1
         if not reset or self.p == 0.0:
             return self._marks(tensordict_reset)
         chosen = [i for i, u in zip(reset, self.rng.random(len(reset))) if u < self.p]
         if not chosen:
             return self._marks(tensordict_reset)
         k = len(chosen)
-        episode = self.rng.integers(self.states.shape[0], size=k)
-        step = self.rng.integers(self.states.shape[1], size=k)
+        if self.curriculum is None:
+            episode = self.rng.integers(self.states.shape[0], size=k)
+            step = self.rng.integers(self.states.shape[1], size=k)
+        else:
+            picked = self.curriculum.choose(self.rng, k)
+            if picked is None:  # every demonstration is done: the env's own resets
+                return self._marks(tensordict_reset)
+            episode, step = picked
+            self._source[chosen] = np.stack([episode, step], -1)
         env.restore_copies(chosen, self.states[episode, step], self.final_goals[episode])
         self.demo_resets += k
         self.last = list(zip(chosen, episode.tolist(), step.tolist()))
+        sources = np.stack([episode, step], -1)
         now = env.current_observation()
         if not env.batch_size:  # unbatched: one copy
             for key in _ENTRIES:
                 tensordict_reset.set(key, now.get(key))
-            return self._marks(tensordict_reset, chosen)
+            return self._marks(tensordict_reset, chosen, sources)
         rows = torch.as_tensor(chosen)
         for key in _ENTRIES:
             value = tensordict_reset.get(key).clone()
             value[rows] = now.get(key)[rows]
             tensordict_reset.set(key, value)
-        return self._marks(tensordict_reset, chosen)
+        return self._marks(tensordict_reset, chosen, sources)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(p={self.p}, task={self.task!r}, episodes={self.states.shape[0]}, "
-                f"steps={self.states.shape[1]}, seed={self.seed})")
+                f"steps={self.states.shape[1]}, seed={self.seed}"
+                + (f", curriculum={self.curriculum!r})" if self.curriculum is not None else ")"))
