@@ -119,6 +119,19 @@ class DemoConfig:
     """Probability that a training episode starts from a demonstration state, with the demonstration's final
     achieved goal (DemoStateReset; the paper's "Ours, Resets"); needs a demo set with simulator states.
     Never in evaluation. 0: every episode starts from the env's own reset."""
+    curriculum: Literal["uniform", "reverse"] = "uniform"
+    """Which demonstration state a reset to one starts from: uniform over the demonstration's states (the
+    paper), or reverse: each demonstration's start moves back from its end as the episodes started there
+    succeed (torchrl_demo.envs.ReverseCurriculum, after RFCL; docs/differences.md). Needs demo.reset_prob > 0."""
+    curriculum_demos: int | None = None
+    """Resets to demonstration states use the demo set's first curriculum_demos episodes only (None: all);
+    BC and the demo buffer always use the whole set."""
+    curriculum_step: int | None = None
+    """Reverse curriculum: demonstration steps a start moves back by; None: a tenth of env.max_episode_steps."""
+    curriculum_window: int = 3
+    """Reverse curriculum: the latest episodes from a start that decide whether it moves back."""
+    curriculum_threshold: float = 0.6
+    """Reverse curriculum: the share of successes in that window that moves the start back (in (0, 1])."""
     collect_missing: bool = False
     """If `path` is the task's default demo set (recipes.presets.default_demo_path, e.g.
     demos/data/push_100) and does not exist, make it first: 100 episodes of the default scripted
@@ -316,6 +329,10 @@ RANGES: dict[str, Range] = {
     "explore.random_eps": _PROB,
     "demo.batch_size": _COUNT,
     "demo.reset_prob": _PROB,
+    "demo.curriculum_demos": _COUNT,
+    "demo.curriculum_step": _COUNT,
+    "demo.curriculum_window": _COUNT,
+    "demo.curriculum_threshold": Range(0, 1, open_low=True),
     "train.epochs": _COUNT,
     "train.cycles": _COUNT,
     "train.episodes_per_env": _COUNT,
@@ -427,6 +444,17 @@ def config_problems(cfg: Config) -> list[str]:
     ):
         why = "set --demo.path" if demo.path is None else "it acts on training episodes (train.collect=False has none)"
         problems.append(f"{flag('demo.reset_prob')} {demo.reset_prob}: resets to demonstration states need demos; {why}")
+    if valid("demo.curriculum", "demo.reset_prob") and demo.curriculum == "reverse" and demo.reset_prob == 0:
+        problems.append(f"{flag('demo.curriculum')} reverse: orders resets to demonstration states; set "
+                        f"{flag('demo.reset_prob')} > 0 (the share of training episodes that start from one)")
+    if valid("demo.curriculum", "train.collector", "env.parallel") and demo.curriculum == "reverse" and (
+        train.collector == "ray" or env.parallel
+    ):
+        what = f"{flag('train.collector')} ray" if train.collector == "ray" else f"{flag('env.parallel')}"
+        problems.append(
+            f"{flag('demo.curriculum')} reverse: with {what} every worker would run a schedule of its own, which the "
+            f"run cannot save; use {flag('train.collector')} sync or async without {flag('env.parallel')}"
+        )
     if valid("log.method", "agent.init_actor") and cfg.log.method == "bc_her" and agent.init_actor is None:
         problems.append(
             f"{flag('agent.init_actor')}: method bc_her starts from a BC policy: pass --agent.init-actor "

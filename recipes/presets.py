@@ -130,6 +130,14 @@ def ours_resets(task: str) -> Config:
     return _with(ours(task), demo={"reset_prob": 0.5}, log={"method": "ours_resets"})
 
 
+def ours_reverse(task: str) -> Config:
+    """"Ours, Resets" with a reverse curriculum (an extension of the paper, after RFCL): half of the training
+    episodes start from a demonstration state, each of the set's first 20 demonstrations at a start step that
+    begins a tenth of the episode before its end and moves back by a tenth when 2 of the last 3 episodes from
+    it succeeded (--demo.curriculum-*); the other half, and every evaluation, from the env's own reset."""
+    return _with(ours_resets(task), demo={"curriculum": "reverse", "curriculum_demos": 20}, log={"method": "ours_reverse"})
+
+
 def bc(task: str) -> Config:
     """"BC": supervised regression of the demo actions (mean squared error, original goals), offline:
     no env steps; 20 epochs of 10 cycles of 40 updates on batches of 128 demo rows, evaluated per epoch."""
@@ -170,6 +178,7 @@ METHODS = {
     "paper": paper,
     "ours-paper": lambda task: ours(task, paper(task)),
     "ours-resets": ours_resets,
+    "ours-reverse": ours_reverse,
     "ours-baselines": ours_baselines,
 }
 _DOCS = {
@@ -183,10 +192,11 @@ _DOCS = {
     "paper": "DDPG+HER with the paper's hyperparameters (4x256, batch 1024)",
     "ours-paper": "the paper's method with its hyperparameters (4x256, batch 1024 + 128 demo rows)",
     "ours-resets": "the paper's Ours, Resets: ours + half of the training episodes start from a demo state",
+    "ours-reverse": "ours-resets whose demo starts follow a reverse curriculum (an extension of the paper)",
     "ours-baselines": "the paper's method with baselines' exploration (Gaussian 0.2, p=0.3)",
 }
 # The paper's stacking comparison (Table 1, Fig. 6-7).
-STACK_METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter")
+STACK_METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter", "ours-reverse")
 
 
 def reach_ci() -> Config:

@@ -89,6 +89,23 @@ def ray_init_config(address: str | None, *, num_cpus: int, log_to_driver: bool =
     return dict(address=address, log_to_driver=log_to_driver)
 
 
+def check_ray_address(address: str, timeout: float = 5.0) -> None:
+    """Raises ValueError unless ``address`` is well formed and, for ``HOST:PORT`` and
+    ``ray://HOST:PORT``, something accepts a TCP connection there within ``timeout`` seconds (checked
+    before any worker is started, so a wrong address is one line, not a hang in ``ray.init``)."""
+    import socket
+
+    ray_init_config(address, num_cpus=1)  # the form
+    if address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ValueError(f"no Ray head answers at {host}:{port} ({err.strerror or err}); start one with "
+                         "`ray start --head` or pass the address it printed") from None
+
+
 def worker_env_fns(
     task: str, *, seeds: SeedTree, num_workers: int, num_envs: int, segment: int = 0, demo_reset=None, **env_kwargs
 ) -> list[Callable[[], EnvBase]]:

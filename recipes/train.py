@@ -13,6 +13,8 @@ normalisers -> gradient steps -> target update), an evaluation, a checkpoint and
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import functools
 import os
 import sys
@@ -29,14 +31,15 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
 import envs  # noqa: F401  (registers the stacking tasks FetchStack{N}[Step]-v0)
-from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, flatten
+from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, flag, flatten
 from recipes.plot import plot_curves
 from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
 from torchrl_demo.envs import (
-    DEMO_START_KEY, STACK_TASKS, DemoStateReset, FetchEnv, fetch_reward_fn, make_fetch_env, parse_stack_task,
+    DEMO_SOURCE_KEY, DEMO_START_KEY, STACK_TASKS, DemoStateReset, FetchEnv, ReverseCurriculum, fetch_reward_fn,
+    make_fetch_env, parse_stack_task,
 )
 from torchrl_demo.envs.fetch import _stack_spec, register_fetch_envs
 from torchrl_demo.envs.stack_layout import same_world
@@ -74,6 +77,11 @@ class Components:
     collector: Collector | None
     demos: TensorDictReplayBuffer | None = None
     demo_metadata: dict | None = None
+    curriculum: ReverseCurriculum | None = None
+    """The learner's copy of the reverse curriculum (demo.curriculum=reverse), following the collected
+    batches: saved with the run, and what a resumed run's collector starts from."""
+    resumed: dict | None = None
+    """The saved ``extra`` of the run ``--log.resume`` continues (epoch, env steps, best, config...)."""
 
 
 def actor_kind(task: str, actor: str | None) -> str:
@@ -101,26 +109,52 @@ def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float, ta
 def build(cfg: Config, segment: int = 0) -> Components:
     """Every object of the run, configured from ``cfg`` (tests check each field reaches its object).
 
+    Every input read from disk (the demo set, ``--agent.init-actor``, the state of ``--log.resume``)
+    and the episode length are checked first, and the collector, whose workers are processes, is
+    built last, after the networks, the demo statistics, the init actor and a resumed state are
+    loaded: a bad input raises :class:`~recipes.config.ConfigError` naming its flag while no worker
+    exists, and the workers' first policy and reset schedule are the loaded ones.
+
     Every random stream (training and evaluation envs, exploration, replay sampling, network
     initialisation) comes from ``SeedTree(cfg.train.seed)`` for this ``segment``: 0 for a fresh
     run, the epoch a ``--log.resume`` continues from (docs/guide.md, "Seeds").
     """
-    cfg.validate()  # every value, the demo set and the checkpoints to start from, before anything is built
+    cfg.validate()
     _check_episode_length(cfg)
     # validate() allows a missing demo.path only for the task's default set with demo.collect_missing
     if cfg.demo.path is not None and cfg.demo.collect_missing and not Path(cfg.demo.path).exists():
         _collect_default_demos(cfg.env.task, cfg.demo.path)
+    saved = read_resume_state(cfg)
+    if cfg.demo.path is not None:
+        with input_error("demo.path", cfg.demo.path):
+            load_demo_set(cfg.demo.path, task=_demo_task(cfg))  # every file of the set, before anything exists
+    if cfg.agent.init_actor is not None:
+        with input_error("agent.init_actor", cfg.agent.init_actor):
+            read_checkpoint(cfg.agent.init_actor)
+    if cfg.train.collector == "ray" and cfg.ray.address is not None:
+        from recipes.ray_collection import check_ray_address
+
+        with input_error("ray.address", cfg.ray.address):
+            check_ray_address(cfg.ray.address)
     seeds = SeedTree(cfg.train.seed)
     torch.manual_seed(seeds.int_seed("init", segment))
     if cfg.train.threads is not None:
         torch.set_num_threads(cfg.train.threads)
     flush_denormals()
     # "Ours, Resets": training episodes may start from demonstration states; the evaluation env never does
-    demo_reset = None
+    demo_reset = curriculum = None
     if cfg.demo.reset_prob > 0:
-        demo_reset = DemoStateReset.from_demo_set(
-            cfg.demo.path, p=cfg.demo.reset_prob, task=_demo_task(cfg), seed=seeds.int_seed("demo_reset", segment)
-        )
+        with input_error("demo.path", cfg.demo.path):
+            demo_reset = DemoStateReset.from_demo_set(
+                cfg.demo.path, p=cfg.demo.reset_prob, task=_demo_task(cfg), seed=seeds.int_seed("demo_reset", segment),
+                num_episodes=cfg.demo.curriculum_demos, curriculum=curriculum_settings(cfg),
+            )
+        if demo_reset.curriculum is not None:
+            curriculum = copy.deepcopy(demo_reset.curriculum)
+            if saved is not None:
+                with input_error("log.resume", cfg.log.resume):
+                    curriculum.load_state_dict(saved["curriculum"])
+                demo_reset.curriculum.load_state_dict(saved["curriculum"])
     env = make_fetch_env(
         cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
         seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
@@ -166,13 +200,10 @@ def build(cfg: Config, segment: int = 0) -> Components:
         storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size,
         generator=seeds.generator("replay", segment),
     )
-    frames = cfg.env_steps_per_cycle()
-    collector = None
-    if cfg.train.collect:
-        collector = make_collector(cfg, env, explore_policy, seeds, segment, demo_reset)
     demos = demo_metadata = None
     if cfg.demo.path is not None:
-        episodes, demo_metadata = load_demo_set(cfg.demo.path, task=_demo_task(cfg), env=env)
+        with input_error("demo.path", cfg.demo.path):
+            episodes, demo_metadata = load_demo_set(cfg.demo.path, task=_demo_task(cfg), env=env)
         demos = make_demo_buffer(
             episodes, sampler.reward_fn, batch_size=cfg.demo.batch_size, strategy=cfg.her.strategy, k=cfg.her.k,
             generator=seeds.generator("demo_replay", segment),
@@ -180,8 +211,59 @@ def build(cfg: Config, segment: int = 0) -> Components:
         # demos feed the normaliser too, as in baselines
         update_normalizers(actor, demos.sampler, episodes.reshape(-1))
     if cfg.agent.init_actor is not None:  # after the demos: the loaded normalisers win
-        load_actor(cfg.agent.init_actor, loss=loss)
-    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos, demo_metadata)
+        with input_error("agent.init_actor", cfg.agent.init_actor):
+            load_actor(cfg.agent.init_actor, loss=loss)
+    resumed = None
+    if saved is not None:
+        with input_error("log.resume", cfg.log.resume):
+            resumed = load_training_state(
+                Path(cfg.log.out_dir) / cfg.log.resume, loss=loss, optim=optim, buffer=buffer if cfg.train.collect else None
+            )
+    collector = None
+    if cfg.train.collect:  # last: its workers start with everything above loaded
+        collector = make_collector(cfg, env, explore_policy, seeds, segment, demo_reset)
+    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos,
+                      demo_metadata, curriculum, resumed)
+
+
+@contextlib.contextmanager
+def input_error(key: str, value):
+    """Re-raises what reading the input of flag ``key`` raised (a missing, unreadable or mismatched
+    file, a refused option) as a :class:`ConfigError` that names the flag and its value."""
+    try:
+        yield
+    except ConfigError:
+        raise
+    except (ValueError, OSError, KeyError, TypeError) as err:
+        message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+        raise ConfigError(f"{flag(key)} {value}: {message}") from None
+
+
+def read_resume_state(cfg: Config) -> dict | None:
+    """The saved ``extra`` of ``--log.resume`` (None without it), checked against ``cfg`` before
+    anything is built: the state exists and is readable, the options match (:data:`RESUMABLE_CHANGES`
+    may differ) and ``--train.epochs`` leaves epochs to run."""
+    if not cfg.log.resume:
+        return None
+    with input_error("log.resume", cfg.log.resume):
+        state = find_training_state(Path(cfg.log.out_dir) / cfg.log.resume, with_buffer=cfg.train.collect)
+        extra = read_checkpoint(state / "checkpoint.pt")["extra"]
+        _check_resumable(extra["config"], flatten(cfg))
+    if extra["epoch"] >= cfg.train.epochs:
+        raise ConfigError(
+            f"{flag('log.resume')} {cfg.log.resume}: the run already did {extra['epoch']} epochs; pass "
+            f"{flag('train.epochs')} larger than {extra['epoch']} to continue it."
+        )
+    return extra
+
+
+def curriculum_settings(cfg: Config) -> dict | None:
+    """The :class:`~torchrl_demo.envs.ReverseCurriculum` settings of ``demo.curriculum=reverse`` (None:
+    uniform starts); the step size defaults to a tenth of the episode length."""
+    if cfg.demo.curriculum != "reverse":
+        return None
+    step = cfg.demo.curriculum_step or max(1, cfg.env.max_episode_steps // 10)
+    return {"step_size": step, "window": cfg.demo.curriculum_window, "threshold": cfg.demo.curriculum_threshold}
 
 
 def flush_denormals() -> None:
@@ -258,6 +340,17 @@ def _collect_default_demos(task: str, path: str) -> None:
     collect_demos(["--task", task, "--episodes", "100", "--seed", "0", "--out", path])
 
 
+def episode_outcomes(episodes) -> list[tuple[bool, bool]]:
+    """``[(started from a demo state, succeeded at its last step), ...]`` per episode of flat ``episodes``
+    (whole consecutive episodes, as :func:`split_episodes` gives them, with DemoStateReset's marks)."""
+    done = episodes.get(("next", "done")).reshape(-1)
+    ends = done.nonzero().reshape(-1)
+    starts = torch.cat([ends.new_zeros(1), ends[:-1] + 1])
+    from_demo = episodes.get(DEMO_START_KEY).reshape(-1)[starts]
+    success = episodes.get(("next", "is_success")).reshape(-1)[ends]
+    return list(zip(from_demo.tolist(), success.bool().tolist()))
+
+
 def _step(cfg: Config, env_steps: int, updates: int) -> int:
     """The MLflow step of an epoch's metrics: env steps, or updates for offline (bc) runs."""
     return env_steps if cfg.train.collect else updates
@@ -286,9 +379,8 @@ def _demo_task(cfg: Config) -> str:
 
 
 def _saved_epoch(cfg: Config) -> int:
-    """The epoch the state of ``--log.resume`` was saved at (read before anything is built)."""
-    state = find_training_state(Path(cfg.log.out_dir) / cfg.log.resume, with_buffer=cfg.train.collect)
-    return int(read_checkpoint(state / "checkpoint.pt")["extra"]["epoch"])
+    """The epoch the state of ``--log.resume`` was saved at (read and checked before anything is built)."""
+    return int(read_resume_state(cfg)["epoch"])
 
 
 # Options added after runs were saved, with the values those runs ran with (issue 11): a run saved before an
@@ -312,9 +404,9 @@ def _check_episode_length(cfg: Config) -> None:
     register_fetch_envs()
     limit = gym.spec(cfg.env.task).max_episode_steps
     if limit != cfg.env.max_episode_steps:
-        raise ValueError(
-            f"env.max_episode_steps={cfg.env.max_episode_steps} but {cfg.env.task} is truncated after "
-            f"{limit} steps; set --env.max-episode-steps {limit}."
+        raise ConfigError(
+            f"{flag('env.max_episode_steps')} {cfg.env.max_episode_steps}: {cfg.env.task} is truncated after "
+            f"{limit} steps; set {flag('env.max_episode_steps')} {limit}."
         )
 
 
@@ -325,6 +417,15 @@ def main(cfg: Config) -> dict:
     # its first epochs' tasks nor of any evaluation stream
     segment = _saved_epoch(cfg) if cfg.log.resume else 0
     c = build(cfg, segment=segment)
+    try:
+        return _train(cfg, c)
+    finally:  # on every path (an error, Ctrl-C, SIGTERM through the CLI's handler): no worker outlives the run
+        if c.collector is not None:
+            c.collector.shutdown()
+
+
+def _train(cfg: Config, c: Components) -> dict:
+    """The training loop of :func:`main` over the built components ``c``."""
     uri = cfg.log.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
     T = cfg.env.max_episode_steps
     n_updates = cfg.updates_per_cycle()  # train.updates_per_step x the env steps of a cycle
@@ -332,18 +433,10 @@ def main(cfg: Config) -> dict:
     env_steps = updates = start_epoch = 0
     best = -1.0
     pending_metrics = None
-    if cfg.log.resume:
-        extra = load_training_state(
-            Path(cfg.log.out_dir) / cfg.log.resume, loss=c.loss, optim=c.optim, buffer=c.buffer if cfg.train.collect else None
-        )
-        _check_resumable(extra["config"], flatten(cfg))
+    if c.resumed is not None:  # build() loaded it (and checked its options)
+        extra = c.resumed
         start_epoch, env_steps, updates, best = extra["epoch"], extra["env_steps"], extra["updates"], extra["best"]
         pending_metrics = extra.get("metrics")
-        if start_epoch >= cfg.train.epochs:
-            raise ValueError(
-                f"--log.resume {cfg.log.resume}: the run already did {start_epoch} epochs; pass --train.epochs "
-                f"larger than {start_epoch} to continue it."
-            )
     tracker = Tracker(  # a TorchRL Logger: the run directory first, then MLflow (recipes/tracking.py)
         cfg.log.experiment or cfg.env.task,
         uri,
@@ -397,6 +490,7 @@ def main(cfg: Config) -> dict:
             t_epoch = time.perf_counter()
             train_success, terms = [], []
             demo_starts = episode_starts = 0  # DemoStateReset marks its episodes' first steps (any collector)
+            success_by_start = {True: [], False: []}  # final-step success of episodes from a demo state / the rest
             for _ in range(cfg.train.cycles):
                 if batches is not None:
                     # collect: num_envs * episodes_per_env whole episodes with the exploring policy (async: the
@@ -404,14 +498,19 @@ def main(cfg: Config) -> dict:
                     t_sim = time.perf_counter()
                     batch = next(batches)
                     timing["simulation"] += time.perf_counter() - t_sim
+                    if c.curriculum is not None:  # the same outcomes, in the same order, as the env's copy saw
+                        c.curriculum.record_batch(batch)
                     episodes = split_episodes(batch)
                     env_steps += episodes.shape[0]
                     train_success.append(final_step_success(episodes))
                     if DEMO_START_KEY in episodes.keys():
                         demo_starts += int(episodes.get(DEMO_START_KEY).sum())
                         episode_starts += int(episodes.get(("next", "done")).sum())
-                        # a mark, not a part of the transitions: neither it nor its ("next", ...) copy is stored
-                        episodes = episodes.exclude(DEMO_START_KEY, ("next", DEMO_START_KEY))
+                        for from_demo, ok in episode_outcomes(episodes):
+                            success_by_start[from_demo].append(ok)
+                        # marks, not parts of the transitions: neither they nor their ("next", ...) copies are stored
+                        marks = [k for k in (DEMO_START_KEY, DEMO_SOURCE_KEY) if k in episodes.keys()]
+                        episodes = episodes.exclude(*marks, *(("next", k) for k in marks))
                     # write, then refresh the normalisers from HER-relabelled samples of the new episodes
                     c.buffer.extend(episodes)
                     update_normalizers(c.loss.actor, c.sampler, episodes)
@@ -453,10 +552,20 @@ def main(cfg: Config) -> dict:
                 metrics["train/success_rate"] = sum(train_success) / len(train_success)
             if episode_starts:
                 metrics["train/demo_reset_fraction"] = demo_starts / episode_starts
+                for from_demo, name in ((True, "demo_start"), (False, "env_start")):
+                    if success_by_start[from_demo]:
+                        outcomes = success_by_start[from_demo]
+                        metrics[f"train/success_rate_{name}"] = sum(outcomes) / len(outcomes)
+            if c.curriculum is not None:
+                stats = c.curriculum.stats()
+                metrics["train/curriculum_remaining"] = stats["remaining"]
+                metrics["train/curriculum_done"] = stats["done"]
             history.append(metrics)
             improved = ev["success_rate"] > best
             best = max(best, ev["success_rate"])
             extra = _extra(cfg, epoch, env_steps, updates, best)
+            if c.curriculum is not None:
+                extra["curriculum"] = c.curriculum.state_dict()
             save_checkpoint(ckpt, loss=c.loss, optim=c.optim, extra=extra)
             if improved:
                 save_checkpoint(ckpt.with_name("best.pt"), loss=c.loss, optim=c.optim, extra=extra)
@@ -481,8 +590,6 @@ def main(cfg: Config) -> dict:
         loop_seconds = time.perf_counter() - start  # the training loop, without the collector's shutdown below
         status = "FINISHED"
     finally:
-        if c.collector is not None:
-            c.collector.shutdown()
         c.eval_env.close()
         if video_env is not None:
             video_env.close()
@@ -537,18 +644,36 @@ def resolve_precision(precision: str, device: str) -> str:
 def cli(args: list[str] | None = None) -> Config:
     """The config of a preset and flags (``args``, default ``sys.argv[1:]``), validated: a bad value
     exits with status 2 and a message naming its flag and what it allows, before anything is built."""
-    cfg = tyro.extras.overridable_config_cli(presets(), args=args, description=__doc__)
+    cfg = tyro.extras.overridable_config_cli(presets(), args=args, description=__doc__, prog="python -m recipes.train")
     try:
         cfg.validate()
     except ConfigError as err:
-        print(f"recipes.train: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        exit_with(err)
     return cfg
+
+
+def exit_with(err: ConfigError) -> None:
+    """The CLI's answer to a bad input: ``recipes.train: error: ...`` on stderr, exit status 2."""
+    print(f"recipes.train: error: {err}", file=sys.stderr)
+    raise SystemExit(2) from None
+
+
+def _exit_on_sigterm() -> None:
+    """SIGTERM raises SystemExit in the main thread, so the ``finally`` blocks shut the collector's
+    workers down and end the MLflow run as on Ctrl-C (Python's default would end the process at once,
+    leaving its worker processes behind)."""
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 
 if __name__ == "__main__":
     cfg = cli()
-    summary = main(cfg)
+    _exit_on_sigterm()
+    try:
+        summary = main(cfg)
+    except ConfigError as err:  # an input checked before any worker or MLflow run exists
+        exit_with(err)
     uri = summary["tracking_uri"]
     print(
         f"run {summary['run_id']}: final eval/success_rate={summary['final_success']:.3f} "
