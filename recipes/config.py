@@ -217,7 +217,10 @@ class LogConfig:
     out_dir: str = "runs"
     """Local directory for checkpoints (one sub-directory per run)."""
     progress: bool = True
-    """Show a tqdm progress bar."""
+    """Show a tqdm progress bar (only where the output is a terminal)."""
+    verbose: bool = False
+    """Keep the dependencies' notices on the terminal: torchrl's and MLflow's INFO lines, gymnasium-robotics'
+    import notice (recipes/__init__.py)."""
     video_every: int = 0
     """Epochs between evaluation videos (GIF of one deterministic episode, logged to MLflow); 0: none.
     Needs headless OpenGL: MUJOCO_GL=egl or osmesa."""
@@ -254,12 +257,13 @@ class Config:
         that must exist. ``recipes.train.cli`` and ``recipes.train.main`` call it before building anything."""
         problems = config_problems(self)
         if problems:
-            raise ConfigError("invalid options:\n  " + "\n  ".join(problems))
+            raise ConfigError("invalid options:\n  " + "\n  ".join(problems), problems=problems)
 
 
 # Options that may differ between a run and its resumption.
 RESUMABLE_CHANGES = (
     "train.epochs", "train.target_success", "train.state_every", "log.progress", "log.resume", "log.video_every",
+    "log.verbose",
     # where and how it runs, not what it learns: a run may continue on another machine
     "train.collector", "train.device", "ray.workers", "ray.address",
 )
@@ -278,7 +282,12 @@ def flatten(cfg, prefix: str = "") -> dict[str, object]:
 
 
 class ConfigError(ValueError):
-    """A config value that is not allowed; the message names each bad flag and what it allows."""
+    """A config value or an input that is not allowed; the message names each bad flag and what it
+    allows, ``problems`` holds one line per bad value."""
+
+    def __init__(self, message: str, problems: list[str] | None = None):
+        super().__init__(message)
+        self.problems = problems or [message]
 
 
 @dataclass(frozen=True)
@@ -405,7 +414,8 @@ def config_problems(cfg: Config) -> list[str]:
     per_cycle = ("env.num_envs", "train.episodes_per_env", "env.max_episode_steps", "train.collector", "ray.workers")
     steps = cfg.env_steps_per_cycle() if valid(*per_cycle) else None
     updates = train.updates_per_step * steps if steps is not None and valid("train.updates_per_step") else None
-    if updates is not None and (abs(updates - round(updates)) > 1e-6 or round(updates) < 1):
+    # within 1e-3 of a whole number: a value typed with 6 digits (0.333333 x 150 = 49.99995) is that number
+    if updates is not None and (abs(updates - round(updates)) > 1e-3 or round(updates) < 1):
         near = max(1, round(updates))
         problems.append(
             f"{flag('train.updates_per_step')} {train.updates_per_step!r}: gives {updates:g} updates per cycle of "

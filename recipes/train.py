@@ -236,6 +236,7 @@ def input_error(key: str, value):
         raise
     except (ValueError, OSError, KeyError, TypeError) as err:
         message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+        message = "; ".join(line.strip() for line in message.splitlines() if line.strip())  # one line
         raise ConfigError(f"{flag(key)} {value}: {message}") from None
 
 
@@ -386,7 +387,10 @@ def _saved_epoch(cfg: Config) -> int:
 # Options added after runs were saved, with the values those runs ran with (issue 11): a run saved before an
 # option existed is resumed as if it had been given that value.
 ADDED_OPTIONS = {"train.collector": "sync", "train.device": "cpu", "train.precision": "float32", "ray.workers": 2,
-                 "ray.address": None}
+                 "ray.address": None, "agent.critic_weight_decay": None, "agent.critics": 1,
+                 "agent.critic_layer_norm": False, "agent.q_filter_margin": 0.0, "demo.curriculum": "uniform",
+                 "demo.curriculum_demos": None, "demo.curriculum_step": None, "demo.curriculum_window": 3,
+                 "demo.curriculum_threshold": 0.6, "log.verbose": False}
 
 
 def _check_resumable(saved: dict, given: dict) -> None:
@@ -478,7 +482,7 @@ def _train(cfg: Config, c: Components) -> dict:
     # seconds of the training loop per part (summary["timing"], time/share/* metrics; bench/train_throughput.py)
     timing = dict.fromkeys(("simulation", "replay_sampling", "update_math", "target_update", "evaluation"), 0.0)
     autocast = {"float32": None, "bfloat16": torch.bfloat16}[precision]
-    bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=not cfg.log.progress)
+    bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=None if cfg.log.progress else True)  # None: off where stderr is no terminal
     batches = iter(c.collector) if c.collector is not None else None
     # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
     learn_from, agent_rows, demo_rows = (
@@ -653,8 +657,10 @@ def cli(args: list[str] | None = None) -> Config:
 
 
 def exit_with(err: ConfigError) -> None:
-    """The CLI's answer to a bad input: ``recipes.train: error: ...`` on stderr, exit status 2."""
-    print(f"recipes.train: error: {err}", file=sys.stderr)
+    """The CLI's answer to a bad input: one ``recipes.train: error: ...`` line per bad value on stderr,
+    exit status 2."""
+    for problem in err.problems:
+        print(f"recipes.train: error: {problem}", file=sys.stderr)
     raise SystemExit(2) from None
 
 

@@ -215,3 +215,16 @@ def test_the_command_line_says_which_flag_is_wrong(tmp_path):
     assert "--train.epochs -3: must be >= 1" in proc.stderr
     assert f"--demo.path {missing}: does not exist" in proc.stderr and "Traceback" not in proc.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_updates_per_step_an_error_suggests_is_accepted():
+    import re
+
+    cfg = _with(Config(), env={"task": "FetchStack4-v0", "num_envs": 1, "max_episode_steps": 150},
+                train={"updates_per_step": 0.35})  # 52.5 updates per cycle of 150 env steps
+    (problem,) = config_problems(cfg)
+    suggested = re.search(r"e\.g\. ([0-9.]+) for (\d+)", problem)
+    assert suggested is not None, problem
+    fixed = _with(cfg, train={"updates_per_step": float(suggested.group(1))})
+    assert config_problems(fixed) == [] and fixed.updates_per_cycle() == int(suggested.group(2))
+    assert config_problems(_with(cfg, train={"updates_per_step": 0.333333})) == []  # 49.99995: 50
