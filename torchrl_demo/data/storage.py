@@ -45,3 +45,38 @@ class PackedTensorStorage(LazyTensorStorage):
             offsets[value.dtype] += width
         self._storage = out
         self.initialized = True
+
+    def dumps(self, path) -> None:
+        """Writes the filled rows only (``len(self)`` of them, not the capacity: a run's resumable state
+        grows with its data, not with ``buffer_size``), each entry a memory-mapped file, and the length
+        and capacity in ``storage_metadata.json``."""
+        import json
+        from pathlib import Path
+
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        n = len(self)
+        if n:
+            self._storage[:n].memmap(path / "rows", num_threads=0)
+        (path / "storage_metadata.json").write_text(
+            json.dumps({"len": n, "max_size": self.max_size, "format": "packed-rows-v1"})
+        )
+
+    def loads(self, path) -> None:
+        """Restores what :meth:`dumps` wrote (into this storage's capacity, which must hold it)."""
+        import json
+        from pathlib import Path
+
+        path = Path(path)
+        meta = json.loads((path / "storage_metadata.json").read_text())
+        if meta.get("format") != "packed-rows-v1":
+            return super().loads(path)  # a state written by LazyTensorStorage (the whole capacity)
+        n = int(meta["len"])
+        if n > self.max_size:
+            raise ValueError(f"PackedTensorStorage.loads: {path} holds {n} rows, this storage only {self.max_size}.")
+        if n:
+            rows = TensorDict.load_memmap(path / "rows")
+            if not self.initialized:
+                self._init_standard(rows[0])
+            self._storage[:n] = rows
+        self._len = n
