@@ -104,7 +104,9 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         epochs = {m.step: int(m.value) for m in client.get_metric_history(run.info.run_id, "train/epoch")}
         resumed = sorted(int(v) for k, v in tags.items() if k.startswith("resume/") and k.endswith("/epoch"))
         first_after_resume = {e + 1 for e in resumed}
-        out[(tags["method"], tags["task"])].append(
+        # what the run ran (its preset and the flags that change the method, recipes.train.variant), not a
+        # tag a user must remember to set; runs from before the variant tag fall back to the method tag
+        out[(tags.get("variant") or tags["method"], tags["task"])].append(
             {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
              "offline": run.data.params.get("train.collect") == "False",
              "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
@@ -115,6 +117,28 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
              "reeval": _reevals(client, run.info.run_id, history[-1].step, best_step)}
         )
     return {key: _choose_offline_per_seed(rs) for key, rs in out.items()}
+
+
+def uncounted_runs(client: mlflow.MlflowClient, group: str | None = None) -> list[dict]:
+    """The runs :func:`collect_runs` leaves out, with the reason: not finished (still running, killed
+    or crashed: MLflow's status), or finished without an evaluation."""
+    experiments = [e.experiment_id for e in client.search_experiments() if e.name != "reports"]
+    out = []
+    for run in client.search_runs(experiments, max_results=10_000) if experiments else []:
+        tags = run.data.tags
+        if "method" not in tags or "task" not in tags or (group is not None and tags.get("group") != group):
+            continue
+        status = run.info.status
+        if status != "FINISHED":
+            why = {"RUNNING": "not finished (running, or killed before it ended)", "FAILED": "failed (crashed)",
+                   "KILLED": "killed"}.get(status, f"status {status}")
+        elif not client.get_metric_history(run.info.run_id, KEY):
+            why = f"finished without an {KEY}"
+        else:
+            continue
+        out.append({"run_id": run.info.run_id, "name": run.info.run_name, "task": tags["task"],
+                    "method": tags.get("variant") or tags["method"], "why": why})
+    return out
 
 
 def continuity(epochs: list[int] | None, resumed_at: list[int]) -> str:
@@ -199,6 +223,8 @@ def _headline(rs: list[dict], which: str) -> str:
 
 
 def _steps_cell(rs: list[dict], min_episodes: int) -> str:
+    if all(sum(r["eval_episodes"]) < min_episodes for r in rs):
+        return f"n/a (fewer than {min_episodes} episodes)"  # the smoothing window never fills
     cells = []
     for t in THRESHOLDS:
         reach = [steps_to(smoothed(r["values"], r["eval_episodes"], min_episodes), r["steps"], t) for r in rs]
@@ -207,7 +233,8 @@ def _steps_cell(rs: list[dict], min_episodes: int) -> str:
     return " / ".join(cells)
 
 
-def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_episodes: int = 50) -> list[Path]:
+def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_episodes: int = 50,
+                 uncounted: list[dict] | None = None) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     methods = sorted({m for m, _ in runs})
     tasks = sorted({t for _, t in runs})
@@ -276,6 +303,10 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
                 f"{cell(r, 'final')} | {cell(r, 'best')} | {max(r['values']):.2f} | {r['values'][-1]:.2f} | "
                 f"{continuity(r.get('epochs'), r.get('resumed_at', []))} | {r.get('wall_s', 0):.0f} |"
             )
+    if uncounted:
+        lines += ["", "## Runs not counted", "", "| method | task | run name | run id | why |", "|---|---|---|---|---|"]
+        lines += [f"| {r['method']} | {r['task']} | {r['name']} | `{r['run_id']}` | {r['why']} |"
+                  for r in sorted(uncounted, key=lambda r: (r["task"], r["method"], r["name"] or ""))]
     files = [out / "report.md"]
     for task in tasks:
         fig, ax = plt.subplots(figsize=(6, 4))
@@ -364,7 +395,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
         n = evaluate_missing(client, runs, out_dir=args.out_dir, episodes=args.episodes, tracking_uri=args.tracking_uri)
         print(f"re-evaluated {n} checkpoints")
         runs = collect_runs(client, args.group)  # offline choices may change with the new selection results
-    files = write_report(runs, Path(args.out), smooth_episodes=args.smooth_episodes)
+    files = write_report(runs, Path(args.out), smooth_episodes=args.smooth_episodes,
+                         uncounted=uncounted_runs(client, args.group))
     exp = client.get_experiment_by_name("reports")
     exp_id = exp.experiment_id if exp is not None else client.create_experiment("reports")
     report_run = client.create_run(exp_id, run_name="report")

@@ -159,3 +159,29 @@ def test_stacking_tasks_get_a_blocks_at_goal_column(tmp_path):
     stack = stack.split("## Runs")[0]
     assert next(ln for ln in stack.splitlines() if ln.startswith("| ours |")).endswith("| n/a |")
     assert "blocks at goal" in stack and "blocks at goal" not in push
+
+
+def test_runs_group_by_their_variant_and_uncounted_runs_are_listed_with_the_reason(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_experiment("FetchPush-v4")
+    plain = log_run("ours", "FetchPush-v4", 0, [0.1, 0.5], final=(0.5, 200))
+    twin = log_run("ours", "FetchPush-v4", 1, [0.2, 0.6], final=(0.6, 200))
+    with mlflow.start_run(run_id=plain):
+        mlflow.set_tag("variant", "push-ours")
+    with mlflow.start_run(run_id=twin):  # one method tag, another method: never one cell with push-ours
+        mlflow.set_tag("variant", "push-ours --agent.critics 2")
+    # a run still running (or killed before it ended) and one that crashed
+    client = mlflow.MlflowClient(uri)
+    exp = client.get_experiment_by_name("FetchPush-v4").experiment_id
+    running = client.create_run(exp, run_name="killed", tags={"method": "ours", "task": "FetchPush-v4", "group": "g"})
+    crashed = client.create_run(exp, run_name="crashed", tags={"method": "ours", "task": "FetchPush-v4", "group": "g"})
+    client.set_terminated(crashed.info.run_id, "FAILED")
+    report_main(["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--group", "g"])
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert row(text, "push-ours").split("|")[2].strip() == "1"  # one seed each
+    assert row(text, "push-ours --agent.critics 2").split("|")[2].strip() == "1"
+    uncounted = text.split("## Runs not counted")[1]
+    assert f"`{running.info.run_id}` | not finished" in uncounted and f"`{crashed.info.run_id}` | failed" in uncounted
+    # 2 epochs of 10 episodes never fill the 50-episode smoothing window: said, not "0/1"
+    assert "n/a (fewer than 50 episodes)" in row(text, "push-ours")
