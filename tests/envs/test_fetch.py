@@ -43,6 +43,17 @@ def test_seeding_is_reproducible_and_copies_differ():
     assert not torch.equal(a["desired_goal"][0], a["desired_goal"][1])
 
 
+def test_an_int_seed_gives_every_copy_its_own_stream_of_the_seed_tree():
+    # the seed + i chain would make seed 3's second copy seed 4's first
+    a = make_fetch_env("FetchPush-v4", num_envs=2, seed=3).reset()
+    c = make_fetch_env("FetchPush-v4", num_envs=2, seed=4).reset()
+    assert not torch.equal(a["desired_goal"][1], c["desired_goal"][0])
+    from torchrl_demo.trainers import SeedTree
+
+    tree = make_fetch_env("FetchPush-v4", num_envs=2, seed=SeedTree(3).env_seeds("train_env", 2)).reset()
+    assert torch.equal(a["desired_goal"], tree["desired_goal"])
+
+
 def test_unbatched_and_parallel():
     single = FetchEnv("FetchReach-v4")
     assert single.batch_size == torch.Size([])

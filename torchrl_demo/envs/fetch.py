@@ -242,9 +242,10 @@ def make_fetch_env(
         num_envs: number of copies.
         parallel: step each copy in its own worker process (``ParallelEnv`` of unbatched
             :class:`FetchEnv`); otherwise one in-process :class:`FetchEnv` steps them in turn.
-        seed: an int: copy ``i`` is seeded with ``seed + i``; a sequence of ``num_envs`` ints: copy
-            ``i`` is seeded with ``seed[i]`` (independent streams, see
-            :class:`~torchrl_demo.trainers.SeedTree`).
+        seed: an int: each copy gets its own stream of the seed tree ``SeedTree(seed)``
+            (:class:`~torchrl_demo.trainers.SeedTree`, role ``train_env``: no two seeds or copies
+            share a stream, unlike the ``seed + i`` chain of ``EnvBase.set_seed``); a sequence of
+            ``num_envs`` ints: copy ``i`` is seeded with ``seed[i]``.
         device: device of the env outputs.
         demo_reset: a :class:`~torchrl_demo.envs.DemoStateReset` (resets to demonstration states,
             for training envs only): on the in-process env, or a copy with its own random stream
@@ -258,7 +259,11 @@ def make_fetch_env(
         seed = int(seed)  # numpy integers too
     elif seed is not None and not isinstance(seed, (list, tuple)) and not hasattr(seed, "__len__"):
         raise TypeError(f"make_fetch_env: seed must be an int or a sequence of num_envs ints, got {type(seed).__name__}.")
-    if seed is not None and not isinstance(seed, int):
+    if isinstance(seed, int):
+        from torchrl_demo.trainers.seeds import SeedTree  # here: trainers imports this package
+
+        seeds = SeedTree(seed).env_seeds("train_env", num_envs)
+    elif seed is not None:
         seeds = [int(s) for s in seed]
         if len(seeds) != num_envs:
             raise ValueError(f"make_fetch_env: got {len(seeds)} seeds for num_envs={num_envs}.")
@@ -277,8 +282,6 @@ def make_fetch_env(
         env = FetchEnv(task, num_envs=num_envs, device=device, seeds=seeds)
         if demo_reset is not None:
             env = TransformedEnv(env, demo_reset)
-    if isinstance(seed, int):
-        env.set_seed(seed)
     return env
 
 
