@@ -39,7 +39,8 @@ class RunningNormalizer(nn.Module):
     def update(self, x: torch.Tensor) -> None:
         if x.shape[-1] != self.size:
             raise ValueError(f"RunningNormalizer.update: expected last dim {self.size}, got shape {tuple(x.shape)}.")
-        x = x.reshape(-1, self.size).to(torch.float64).clamp(-self.clip_input, self.clip_input)
+        # the statistics' device, whatever the data's (e.g. CPU episodes for a learner on a GPU)
+        x = x.reshape(-1, self.size).to(device=self.sum.device, dtype=torch.float64).clamp(-self.clip_input, self.clip_input)
         self.sum += x.sum(0)
         self.sumsq += x.square().sum(0)
         self.count += x.shape[0]

@@ -235,6 +235,7 @@ def evaluate(
     the result also has ``blocks_at_goal``: the mean number of blocks at their goals at the final
     step, the partial progress that a success rate of 0 hides (e.g. Stack4 early in training).
     """
+    policy = on_env_device(policy, env)
     n_par = int(env.batch_size.numel()) if env.batch_size else 1
     rounds = -(-num_episodes // n_par)
     within = getattr(reward_fn, "within", None)
@@ -260,12 +261,31 @@ def evaluate(
     return out
 
 
+def on_env_device(policy, env: EnvBase):
+    """``policy`` as a callable that gets ``env``'s outputs on its own device and gives its outputs back on
+    ``env``'s (TorchRL's ``rollout`` moves nothing: a learner's policy on a GPU meets CPU env outputs);
+    ``policy`` itself where both are on one device."""
+    tensors = [*policy.parameters(), *policy.buffers()] if isinstance(policy, torch.nn.Module) else []
+    device = tensors[0].device if tensors else None
+    env_device = env.device if env.device is not None else torch.device("cpu")
+    if device is None or device == env_device:
+        return policy
+    out_keys = list(getattr(policy, "out_keys", ["action"]))
+
+    def act(td):
+        out = policy(td.to(device, non_blocking=True))
+        return td.update(out.select(*out_keys).to(env_device))
+
+    return act
+
+
 @torch.no_grad()
 def render_episode(env, policy, max_steps: int) -> list:
     """RGB frames of one deterministic episode of the first copy of a :class:`FetchEnv` built with
     ``render_mode="rgb_array"`` (``max_steps + 1`` frames)."""
     from torchrl.envs.utils import step_mdp
 
+    policy = on_env_device(policy, env)
     td = env.reset()
     frames = [env.gym_envs[0].render()]
     with set_exploration_type(ExplorationType.DETERMINISTIC):
