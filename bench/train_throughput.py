@@ -14,7 +14,7 @@ same number of env steps (default 2 epochs, 2,000 env steps per entry), one afte
   noise sigma 0.2 of the action half-range, gamma 0.98, tau 0.05, Adam 1e-3, HER future k=4, the same
   torch threads, ``learning_starts=0`` (the recipe learns from its first cycle on), and the same evaluation
   work: 10 deterministic episodes on a ``DummyVecEnv`` of 10 envs after every epoch;
-* ``today``: the same preset at ``--baseline-ref`` (default 958243d, the commit issue 11 started from) in a
+* ``today``: the same preset at ``--baseline-ref`` (default 958243d, the loop before the fast one) in a
   temporary ``git worktree`` (removed afterwards), as a subprocess (``--baseline-python``, default this
   Python; ``PYTHONPATH`` = the worktree, checked to import its own code; the demo set of this checkout),
   its rate read from its final line "... after N env steps, M updates, S s". ``--recipe-flags`` do not

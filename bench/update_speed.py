@@ -1,6 +1,6 @@
 """Updates per second of the recipe's update step (torchrl_demo.trainers.update: GoalDDPGLoss, 3x256
 actor and critic, Adam, HER replay + demo rows) at the batch sizes that matter, on the CPU and, when
-one is present, on a GPU (issue 11, item 3). Runs in about 2-4 minutes.
+one is present, on a GPU. Runs in about 2-4 minutes.
 
     python bench/update_speed.py                      # CPU (float32, bfloat16; 1 thread and all), GPU if any
     python bench/update_speed.py --updates 40 --repeats 3 --devices cpu cuda

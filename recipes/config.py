@@ -211,7 +211,9 @@ class LogConfig:
     run_name: str | None = None
     """MLflow run name; default: '<method>-<task>-s<seed>'."""
     method: str = "her"
-    """Method tag logged with the run: her, ours, bc, bc_her, no_bc, no_qfilter, no_her (docs/guide.md)."""
+    """Method tag logged with the run; every preset sets its own (docs/guide.md)."""
+    preset: str | None = None
+    """The preset the options started from (set by the command line; tag preset, "custom" if None)."""
     group: str | None = None
     """Group tag shared by the runs of one sweep (e.g. the seeds of a comparison); `report --group` selects it."""
     out_dir: str = "runs"
@@ -224,6 +226,10 @@ class LogConfig:
     video_every: int = 0
     """Epochs between evaluation videos (GIF of one deterministic episode, logged to MLflow); 0: none.
     Needs headless OpenGL: MUJOCO_GL=egl or osmesa."""
+    keep_state: bool = True
+    """Keep a finished run's resumable state (out_dir/<run_id>/state: its buffers' filled rows and the
+    checkpoint) so that --log.resume can continue it to more epochs; --log.no-keep-state deletes it when the
+    run finishes (checkpoint.pt and best.pt stay)."""
     resume: str | None = None
     """Run id to resume from out_dir/<run_id>/state, logging to the same MLflow run; the other
     options must match the saved run's (train.epochs may grow)."""
@@ -263,7 +269,7 @@ class Config:
 # Options that may differ between a run and its resumption.
 RESUMABLE_CHANGES = (
     "train.epochs", "train.target_success", "train.state_every", "log.progress", "log.resume", "log.video_every",
-    "log.verbose",
+    "log.verbose", "log.preset", "log.keep_state",
     # where and how it runs, not what it learns: a run may continue on another machine
     "train.collector", "train.device", "ray.workers", "ray.address",
 )
@@ -279,6 +285,21 @@ def flatten(cfg, prefix: str = "") -> dict[str, object]:
         else:
             out[f"{prefix}{f.name}"] = value
     return out
+
+
+def unflatten(flat: dict[str, object]) -> Config:
+    """The :class:`Config` of a :func:`flatten` dict (e.g. a saved run's); options it lacks keep their
+    defaults, keys it does not know are an error."""
+    cfg = Config()
+    for key, value in flat.items():
+        section, _, name = key.partition(".")
+        part = getattr(cfg, section, None)
+        if part is None or name not in {f.name for f in dataclasses.fields(part)}:
+            raise ConfigError(f"unknown option {key!r} in a saved config")
+        if isinstance(value, list):
+            value = tuple(value)
+        setattr(part, name, value)
+    return cfg
 
 
 class ConfigError(ValueError):

@@ -4,7 +4,7 @@ Paper names (Nair et al. 2018, Fig. 3 and 5): ``her`` = "HER", ``ours`` = "Ours"
 "BC", ``bc-her`` = "BC+HER", ``no-bc`` = "No BC" (demo buffer only), ``no-qfilter`` = "No Q-Filter",
 ``no-her`` = "No HER", ``ours-resets`` = "Ours, Resets" (stacking). ``ours`` and its ablations use the
 paper's exploration (not its L2, measured to stop learning: PAPER_WEIGHT_DECAY); ``ours-baselines`` is
-Ours with baselines' exploration (the ``ours`` of before issue 14). The ``-paper`` presets use the
+Ours with baselines' exploration (the ``ours`` of the earlier scripted-demo results). The ``-paper`` presets use the
 paper's network and batch sizes, and its L2.
 
 Stacking presets ``stack{N}-{method}`` (N = 2..6, the paper's Table 1) run ``FetchStack{N}-v0``
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from recipes.config import AgentConfig, Config, EnvConfig, ExploreConfig, TrainConfig
+from recipes.config import AgentConfig, Config, EnvConfig, ExploreConfig, LogConfig, TrainConfig
 from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
 
 TASKS = {
@@ -64,7 +64,7 @@ def her(task: str) -> Config:
     40 updates per cycle, 50 cycles per epoch, gaussian noise 0.2, random actions 0.3; the fast loop
     (docs/performance.md): episodes collected in a worker process during the updates, bfloat16 matrix
     products where the hardware has bfloat16 units (``--train.precision auto``; ``--train.collector sync
-    --train.precision float32`` is the loop before issue 11)."""
+    --train.precision float32`` is the synchronous float32 loop)."""
     return Config(
         env=EnvConfig(task=task, num_envs=2, max_episode_steps=episode_steps(task)),
         train=TrainConfig(collector="async", precision="auto"),
@@ -75,7 +75,7 @@ def her(task: str) -> Config:
 # probability 0.1 at every step, and the noise process N is uniform over +-10% of the maximum value of
 # each action dimension"; "L2 regularization with the coefficient 5e-3" (Adam weight_decay on both
 # networks: the gradient of tf's l2_regularizer(5e-3), docs/differences.md item 5). The ``ours`` presets
-# leave the L2 out: measured on FetchPickAndPlace-v4 (docs/results.md, issue 14), with it the actor cannot
+# leave the L2 out: measured on FetchPickAndPlace-v4 (docs/results.md, Fetch tasks with person-like demonstrations), with it the actor cannot
 # fit the demonstrations (BC error 0.23-0.30 after 35,000 env steps against 0.07-0.09 without) and two
 # seeds ended at 0.18 and 0.28 after 60,000 env steps, where the same runs without it learn.
 PAPER_EXPLORATION = {"noise": "uniform", "noise_scale": 0.1, "random_eps": 0.1}
@@ -103,7 +103,7 @@ def ours(task: str, base: Config | None = None) -> Config:
 
 def ours_baselines(task: str) -> Config:
     """Ours with openai/baselines' ``her`` exploration (Gaussian 0.2, random actions with p = 0.3), the
-    defaults the paper's authors' baselines fork kept: the ``ours`` preset before issue 14 (every earlier
+    defaults the paper's authors' baselines fork kept: the earlier ``ours`` preset (every earlier
     Ours result in docs/results.md ran with it)."""
     return _with(ours(task), explore={"noise": "gaussian", "noise_scale": 0.2, "random_eps": 0.3},
                  log={"method": "ours_baselines"})
@@ -164,6 +164,7 @@ def paper(task: str) -> Config:
         agent=AgentConfig(hidden=(256, 256, 256, 256), weight_decay=PAPER_WEIGHT_DECAY),
         explore=ExploreConfig(**PAPER_EXPLORATION),
         train=TrainConfig(batch_size=1024, collector="async", precision="auto"),
+        log=LogConfig(method="paper"),
     )
 
 
@@ -176,7 +177,7 @@ METHODS = {
     "no-qfilter": no_qfilter,
     "no-her": no_her,
     "paper": paper,
-    "ours-paper": lambda task: ours(task, paper(task)),
+    "ours-paper": lambda task: _with(ours(task, paper(task)), log={"method": "ours_paper"}),
     "ours-resets": ours_resets,
     "ours-reverse": ours_reverse,
     "ours-baselines": ours_baselines,
@@ -196,7 +197,7 @@ _DOCS = {
     "ours-baselines": "the paper's method with baselines' exploration (Gaussian 0.2, p=0.3)",
 }
 # The paper's stacking comparison (Table 1, Fig. 6-7).
-STACK_METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter", "ours-reverse")
+STACK_METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "ours-reverse")
 
 
 def reach_ci() -> Config:

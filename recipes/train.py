@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import json
 import os
 import sys
 import time
@@ -31,8 +32,7 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
 import envs  # noqa: F401  (registers the stacking tasks FetchStack{N}[Step]-v0)
-from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, flag, flatten
-from recipes.plot import plot_curves
+from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, LogConfig, flag, flatten, unflatten
 from recipes.presets import presets
 from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
@@ -120,6 +120,8 @@ def build(cfg: Config, segment: int = 0) -> Components:
     run, the epoch a ``--log.resume`` continues from (docs/guide.md, "Seeds").
     """
     cfg.validate()
+    if cfg.log.verbose:
+        keep_dependency_notices()
     _check_episode_length(cfg)
     # validate() allows a missing demo.path only for the task's default set with demo.collect_missing
     if cfg.demo.path is not None and cfg.demo.collect_missing and not Path(cfg.demo.path).exists():
@@ -224,6 +226,16 @@ def build(cfg: Config, segment: int = 0) -> Components:
         collector = make_collector(cfg, env, explore_policy, seeds, segment, demo_reset)
     return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos,
                       demo_metadata, curriculum, resumed)
+
+
+def keep_dependency_notices() -> None:
+    """``--log.verbose``: torchrl's and MLflow's INFO lines in this process and the workers it starts
+    (recipes/__init__.py turns them off for a normal run)."""
+    import logging
+
+    os.environ.update(TORCHRL_DEMO_VERBOSE="1", RL_LOGGING_LEVEL="INFO", MLFLOW_LOGGING_LEVEL="INFO")
+    for name in ("torchrl", "mlflow"):
+        logging.getLogger(name).setLevel(logging.INFO)
 
 
 @contextlib.contextmanager
@@ -341,6 +353,21 @@ def _collect_default_demos(task: str, path: str) -> None:
     collect_demos(["--task", task, "--episodes", "100", "--seed", "0", "--out", path])
 
 
+def _evaluate_start(cfg: Config, c: Components, tracker: Tracker, best_file: Path, timing: dict) -> float:
+    """Evaluates the starting policy before any training, logs it at step 0 and saves it as ``best.pt``
+    (an epoch replaces it only by beating it): the paper's best-of-run includes the policy a run starts
+    from, so BC+HER's best is at least its BC policy. Returns its success rate."""
+    t = time.perf_counter()
+    ev = evaluate(c.eval_env, c.policy, cfg.eval.n_test_rollouts, cfg.env.max_episode_steps, reward_fn=c.sampler.reward_fn)
+    timing["evaluation"] += time.perf_counter() - t
+    save_checkpoint(best_file, loss=c.loss, optim=c.optim, extra=_extra(cfg, -1, 0, 0, ev["success_rate"]))
+    tracker.log_artifact(best_file, "checkpoints")
+    tracker.log_metrics({"eval/success_rate": ev["success_rate"], "eval/return": ev["return"],
+                         "eval/episodes": ev["episodes"], "train/env_steps": 0, "train/updates": 0,
+                         **({"eval/blocks_at_goal": ev["blocks_at_goal"]} if "blocks_at_goal" in ev else {})}, step=0)
+    return ev["success_rate"]
+
+
 def episode_outcomes(episodes) -> list[tuple[bool, bool]]:
     """``[(started from a demo state, succeeded at its last step), ...]`` per episode of flat ``episodes``
     (whole consecutive episodes, as :func:`split_episodes` gives them, with DemoStateReset's marks)."""
@@ -350,6 +377,56 @@ def episode_outcomes(episodes) -> list[tuple[bool, bool]]:
     from_demo = episodes.get(DEMO_START_KEY).reshape(-1)[starts]
     success = episodes.get(("next", "is_success")).reshape(-1)[ends]
     return list(zip(from_demo.tolist(), success.bool().tolist()))
+
+
+# Options that say where, how long or how visibly a run goes, not what it learns: they do not make a
+# variant (seeds are the repeats of one variant).
+NOT_THE_METHOD = (*RESUMABLE_CHANGES, "train.seed", "train.threads", "train.precision", "log.tracking_uri",
+                  "log.experiment", "log.run_name", "log.method", "log.group", "log.out_dir", "log.preset",
+                  "eval.num_envs", "env.parallel", "demo.collect_missing")
+
+
+def variant(cfg: Config) -> str:
+    """What a run ran, as the report groups it: its preset (or its method tag without one) and each
+    option, outside :data:`NOT_THE_METHOD`, that differs from that preset, as a flag, e.g.
+    ``push-ours --agent.critics 2``. Runs of one variant differ by seed only."""
+    table = presets()
+    base = table[cfg.log.preset][1] if cfg.log.preset in table else None
+    name = cfg.log.preset if base is not None else cfg.log.method
+    if base is None:
+        return name
+    ref, given = flatten(base), flatten(cfg)
+    changed = [f"{flag(k)} {_flag_value(given[k])}" for k in sorted(given)
+               if k not in NOT_THE_METHOD and given[k] != ref.get(k)]
+    return " ".join([name, *changed])
+
+
+def _flag_value(value) -> str:
+    return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def _user() -> str:
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):  # no user name in this container
+        return "unknown"
+
+
+def demo_set_digest(path: str | Path) -> str:
+    """sha256 over a demo set's files (names and contents, in sorted order): two sets at one path with
+    other contents get other digests."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    root = Path(path)
+    for file in sorted(p for p in root.rglob("*") if p.is_file()):
+        digest.update(str(file.relative_to(root)).encode())
+        with file.open("rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                digest.update(chunk)
+    return digest.hexdigest()
 
 
 def _step(cfg: Config, env_steps: int, updates: int) -> int:
@@ -384,13 +461,13 @@ def _saved_epoch(cfg: Config) -> int:
     return int(read_resume_state(cfg)["epoch"])
 
 
-# Options added after runs were saved, with the values those runs ran with (issue 11): a run saved before an
+# Options added after runs were saved, with the values those runs ran with: a run saved before an
 # option existed is resumed as if it had been given that value.
 ADDED_OPTIONS = {"train.collector": "sync", "train.device": "cpu", "train.precision": "float32", "ray.workers": 2,
                  "ray.address": None, "agent.critic_weight_decay": None, "agent.critics": 1,
                  "agent.critic_layer_norm": False, "agent.q_filter_margin": 0.0, "demo.curriculum": "uniform",
                  "demo.curriculum_demos": None, "demo.curriculum_step": None, "demo.curriculum_window": 3,
-                 "demo.curriculum_threshold": 0.6, "log.verbose": False}
+                 "demo.curriculum_threshold": 0.6, "log.verbose": False, "log.preset": None, "log.keep_state": True}
 
 
 def _check_resumable(saved: dict, given: dict) -> None:
@@ -425,7 +502,17 @@ def main(cfg: Config) -> dict:
         return _train(cfg, c)
     finally:  # on every path (an error, Ctrl-C, SIGTERM through the CLI's handler): no worker outlives the run
         if c.collector is not None:
-            c.collector.shutdown()
+            shutdown_collector(c.collector)
+
+
+def shutdown_collector(collector) -> None:
+    """Stops the collector's workers and its weight-sync schemes. TorchRL 0.15's ``shutdown`` leaves the
+    schemes to their ``__del__``, which puts a message on a queue: after an exception the traceback keeps
+    them alive until the interpreter exits, and that put then waits forever for a thread it cannot start
+    (seen: a run that raised after its workers started never exited)."""
+    collector.shutdown()
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        scheme.shutdown()
 
 
 def _train(cfg: Config, c: Components) -> dict:
@@ -445,22 +532,35 @@ def _train(cfg: Config, c: Components) -> dict:
         cfg.log.experiment or cfg.env.task,
         uri,
         log_dir=cfg.log.out_dir,
-        run_name=cfg.log.run_name or f"{cfg.log.method}-{cfg.env.task}-s{cfg.train.seed}",
+        # repeats of one preset and seed get names of their own: the start time tells them apart
+        run_name=cfg.log.run_name or f"{cfg.log.preset or cfg.log.method}-s{cfg.train.seed}-{time.strftime('%m%d-%H%M%S')}",
         run_id=cfg.log.resume,
     )
     precision = resolve_precision(cfg.train.precision, cfg.train.device)  # what "auto" means on this machine
+    commit = git_commit()
+    # the options a resumption may change, as they are now: params are immutable in MLflow, tags are
+    # not, so a search on current/train.epochs finds a run resumed to more epochs
+    tracker.set_tags({f"current/{k}": v for k, v in flatten(cfg).items() if k in RESUMABLE_CHANGES and k != "log.resume"})
     if not cfg.log.resume:
-        tags = {"method": cfg.log.method, "task": cfg.env.task, "seed": cfg.train.seed, "git_commit": git_commit(),
-                "precision": precision}
+        tags = {"method": cfg.log.method, "preset": cfg.log.preset or "custom", "variant": variant(cfg),
+                "task": cfg.env.task,
+                "seed": cfg.train.seed, "git_commit": commit, "precision": precision,
+                # MLflow's own context tags: the UI's Source, Version and User columns
+                "mlflow.source.name": "python -m recipes.train", "mlflow.source.type": "LOCAL",
+                "mlflow.source.git.commit": commit.removesuffix("+dirty"), "mlflow.user": _user()}
         if cfg.log.group:
             tags["group"] = cfg.log.group
         if c.demo_metadata is not None:
             tags.update(demo_set=cfg.demo.path, demo_success_rate=c.demo_metadata["success_rate"],
-                        demo_episodes=c.demo_metadata["num_episodes"])
+                        demo_episodes=c.demo_metadata["num_episodes"], demo_task=c.demo_metadata["task"],
+                        demo_sha256=demo_set_digest(cfg.demo.path))
         tracker.set_tags(tags)
         tracker.log_hparams(flatten(cfg))
         if c.demo_metadata is not None:
             tracker.log_artifact(Path(cfg.demo.path) / "metadata.json", "demos")
+        config_file = tracker.run_dir / "config.json"
+        config_file.write_text(json.dumps(flatten(cfg), indent=1, default=str) + "\n")
+        tracker.log_artifact(config_file, "config")
     else:
         # params are set once per run: the options a resumption may change are tags resume/<n>/<option>
         saved, given = extra["config"], flatten(cfg)
@@ -490,6 +590,8 @@ def _train(cfg: Config, c: Components) -> dict:
     )
     status = "FAILED"
     try:
+        if start_epoch == 0:
+            best = _evaluate_start(cfg, c, tracker, ckpt.with_name("best.pt"), timing)
         for epoch in bar:
             t_epoch = time.perf_counter()
             train_success, terms = [], []
@@ -571,8 +673,10 @@ def _train(cfg: Config, c: Components) -> dict:
             if c.curriculum is not None:
                 extra["curriculum"] = c.curriculum.state_dict()
             save_checkpoint(ckpt, loss=c.loss, optim=c.optim, extra=extra)
+            tracker.log_artifact(ckpt, "checkpoints")  # as written: a killed run's policy can be browsed
             if improved:
                 save_checkpoint(ckpt.with_name("best.pt"), loss=c.loss, optim=c.optim, extra=extra)
+                tracker.log_artifact(ckpt.with_name("best.pt"), "checkpoints")
             stop = cfg.train.target_success is not None and ev["success_rate"] >= cfg.train.target_success
             last = stop or epoch + 1 == cfg.train.epochs
             # state first, then metrics: a resumed run logs each epoch exactly once
@@ -597,19 +701,11 @@ def _train(cfg: Config, c: Components) -> dict:
         c.eval_env.close()
         if video_env is not None:
             video_env.close()
-        if status == "FINISHED":
-            for name in ("checkpoint.pt", "best.pt"):
-                tracker.log_artifact(run_dir / name, "checkpoints")
-            rows = tracker.local_history()  # the whole run, also across resumptions
-            steps = [m["step"] for m in rows]
-            curve = plot_curves(
-                {k: (steps, [m[k] for m in rows]) for k in ("eval/success_rate", "train/success_rate") if k in rows[-1]},
-                run_dir / "learning_curve.png",
-                f"{cfg.log.method} {cfg.env.task} seed {cfg.train.seed}",
-                xlabel="env steps" if cfg.train.collect else "updates (offline)",
-            )
-            tracker.log_artifact(curve, "plots")
-        tracker.end(status)
+        if status == "FINISHED" and not cfg.log.keep_state:
+            import shutil
+
+            shutil.rmtree(run_dir / "state", ignore_errors=True)
+        tracker.end(status)  # the learning curve is MLflow's own chart of eval/success_rate
     return {
         "run_id": tracker.run_id,
         "mlflow_run_id": tracker.mlflow_run_id,  # the same as run_id unless the store was unreachable at the start
@@ -648,12 +744,41 @@ def resolve_precision(precision: str, device: str) -> str:
 def cli(args: list[str] | None = None) -> Config:
     """The config of a preset and flags (``args``, default ``sys.argv[1:]``), validated: a bad value
     exits with status 2 and a message naming its flag and what it allows, before anything is built."""
-    cfg = tyro.extras.overridable_config_cli(presets(), args=args, description=__doc__, prog="python -m recipes.train")
+    args = list(sys.argv[1:] if args is None else args)
+    table = presets()
     try:
+        if args and args[0] in table:
+            cfg = tyro.extras.overridable_config_cli(table, args=args, description=__doc__, prog=PROG)
+            cfg.log.preset = args[0]
+        elif "--log.resume" in args and not any(a in ("-h", "--help") for a in args):
+            # `--log.resume RUN_ID [flags]` alone: the saved run's options, with these flags on top
+            cfg = tyro.cli(Config, default=saved_config(args), args=args, description=__doc__, prog=PROG)
+        else:
+            cfg = tyro.extras.overridable_config_cli(table, args=args, description=__doc__, prog=PROG)
         cfg.validate()
     except ConfigError as err:
         exit_with(err)
     return cfg
+
+
+PROG = "python -m recipes.train"
+
+
+def saved_config(args: list[str]) -> Config:
+    """The config a run saved with its resumable state, for ``--log.resume RUN_ID`` given without a
+    preset (``--log.out-dir`` read from ``args`` too)."""
+    def value(name: str, default: str | None = None) -> str | None:
+        for i, a in enumerate(args):
+            if a == name and i + 1 < len(args):
+                return args[i + 1]
+            if a.startswith(name + "="):
+                return a.split("=", 1)[1]
+        return default
+
+    run_id, out_dir = value("--log.resume"), value("--log.out-dir", LogConfig.out_dir)
+    with input_error("log.resume", run_id):
+        state = find_training_state(Path(out_dir) / run_id, with_buffer=False)
+        return unflatten(read_checkpoint(state / "checkpoint.pt")["extra"]["config"])
 
 
 def exit_with(err: ConfigError) -> None:

@@ -315,7 +315,7 @@ def test_packed_storage_holds_the_same_data_and_works_with_her(tmp_path):
     assert (rb2.storage.get(torch.arange(64)) == rb.storage.get(torch.arange(64))).all()
 
 
-# ---------------------------------------------------------------- reward_fn forms (issue 12, item 5)
+# ---------------------------------------------------------------- reward_fn forms
 def test_torchrl_style_reward_fn_of_a_tensordict_gives_the_same_rewards():
     reward = SparseGoalReward(0.05)
     seen = {}

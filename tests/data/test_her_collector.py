@@ -1,4 +1,4 @@
-"""HERSampler behind a real TorchRL ``Collector`` writing the buffer (issue 12, item 3).
+"""HERSampler behind a real TorchRL ``Collector`` writing the buffer.
 
 What torchrl 0.15's ``Collector(env, policy, replay_buffer=rb, ...)`` writes:
 

@@ -1,4 +1,4 @@
-"""HERSampler keeps its bookkeeping on the storage's device (issue 12, item 4).
+"""HERSampler keeps its bookkeeping on the storage's device.
 
 No GPU is needed for the first tests: they check that every tensor the sampler itself creates
 (layout, indices, random draws) is created on the storage's device, read from the calls made

@@ -1,4 +1,4 @@
-"""HERSampler on every way rows reach the storage (issue 12, items 1-2).
+"""HERSampler on every way rows reach the storage.
 
 Fixtures from ``test_her``: row t of episode e stores ag(s_t) = (e, t, 0) and next ag =
 (e, t + 1, 0). With ``strategy="final"`` and ``k`` huge, every goal must be ag(s_T) = (e, T, 0)

@@ -74,7 +74,7 @@ def test_async_run_is_reproducible(tmp_path):
 
 
 def test_runs_saved_before_the_loop_options_resume_as_they_ran():
-    """A run saved before issue 11 has no train.collector / precision / device in its config: it ran the
+    """A run saved before the fast loop has no train.collector / precision / device in its config: it ran the
     synchronous float32 loop on the CPU, so resuming it with those values is accepted, bfloat16 is not."""
     from recipes.config import flatten
     from recipes.train import ADDED_OPTIONS, _check_resumable

@@ -144,6 +144,33 @@ def test_sigterm_during_training_shuts_the_workers_down(inputs):
     assert proc.returncode != 0
 
 
+RAISE_AT_START = """
+import sys
+import recipes.train as train
+def fail(*args, **kwargs):
+    raise RuntimeError("the starting policy's evaluation failed")
+train.evaluate = fail  # raises right after the collector's worker started, before its first batch
+train.main(train.cli(sys.argv[1:]))
+"""
+
+
+def test_an_error_just_after_the_workers_started_does_not_hang_the_exit(inputs):
+    d, _ = inputs
+    flags = ["--log.out-dir", str(d / "runs"), "--log.tracking-uri", f"sqlite:///{d}/mlflow.db", "--log.no-progress"]
+    proc = subprocess.Popen([sys.executable, "-c", RAISE_AT_START, "reach-her", *flags], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        stderr = "(no exit within 120 s)"
+    finally:
+        left = _group_alive(proc.pid)
+        if left:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert "the starting policy's evaluation failed" in stderr, stderr[-2000:]
+    assert proc.returncode not in (0, None) and not left
+
+
 def _children(pid: int) -> list[str]:
     out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
     return out.stdout.split()

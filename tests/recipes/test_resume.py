@@ -40,7 +40,8 @@ elif point == "mid_epoch":
     log, update, logged = Tracker.log_metrics, train.update, []
     def log_hook(self, metrics, step):
         log(self, metrics, step)
-        logged.append(metrics["train/epoch"])
+        if "train/epoch" in metrics:  # not the starting policy's evaluation at step 0
+            logged.append(metrics["train/epoch"])
     def update_hook(*args, **kwargs):
         out = update(*args, **kwargs)
         if logged and logged[-1] == epoch - 1:
@@ -99,7 +100,9 @@ def _logged_epochs(store, run_id) -> list[tuple[int, float]]:
 
 
 def _local_epochs(run_dir) -> list[int]:
-    return [json.loads(line)["train/epoch"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["step"] == 0 and "train/epoch" not in rows[0]  # the starting policy's evaluation, no epoch
+    return [r["train/epoch"] for r in rows[1:]]
 
 
 # point, epoch, (epochs whose metrics were logged before the kill, the state restored, the first epoch the

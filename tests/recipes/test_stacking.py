@@ -111,3 +111,36 @@ def test_attention_actor_trains_checkpoints_and_reevaluates(tmp_path):
     assert any(k.startswith("actor.net.query.") for k in saved)  # the attention actor was trained and saved
     out = evaluate_checkpoint(ckpt, 2, num_envs=1)  # rebuilt from the checkpoint's config
     assert out["task"] == "FetchStack4-v0" and out["episodes"] == 2
+
+
+def test_a_reverse_curriculum_run_logs_its_schedule_and_a_resume_continues_it(tmp_path):
+    """stack2-ours-reverse with the async collector: the schedule runs in the worker, the learner's copy
+    is logged and saved, and a resumed run's worker and learner both start from the saved schedule."""
+    import json
+
+    from recipes.train import read_checkpoint
+
+    random_stack2_demos(tmp_path / "d", 2)
+    flags = ["stack2-ours-reverse", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
+             "--demo.curriculum-step", "20", "--demo.curriculum-window", "1", "--demo.curriculum-threshold", "1.0",
+             "--train.collector", "async"]
+    cfg = small(cli(flags), tmp_path)
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=2))
+    first = main(cfg)
+    run_dir = tmp_path / "runs" / first["run_id"]
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    last = rows[-1]
+    assert 0.0 <= last["train/curriculum_remaining"] <= 1.0 and last["train/curriculum_done"] == 0.0
+    assert "train/success_rate_demo_start" in last and "train/success_rate_env_start" not in last  # p = 1
+    saved = read_checkpoint(run_dir / "state" / "checkpoint.pt")["extra"]["curriculum"]
+    resumed = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=2),
+                                  log=dataclasses.replace(cfg.log, resume=first["run_id"]))
+    c = build(resumed, segment=1)
+    try:
+        for schedule in (c.curriculum, c.env.transform.curriculum):
+            state = schedule.state_dict()
+            assert all(torch.equal(state[k], saved[k]) for k in saved)
+    finally:
+        c.collector.shutdown()
+    second = main(resumed)
+    assert second["epochs"] == 1 and second["run_id"] == first["run_id"]

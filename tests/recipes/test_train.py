@@ -69,6 +69,8 @@ def custom_config(tmp_path) -> Config:
         group="plumbing-sweep",
         out_dir=str(tmp_path / "ckpt"),
         progress=False,
+        preset="reach-her",
+        keep_state=False,
     )
     return cfg
 
@@ -134,11 +136,16 @@ def run_main(cfg: Config) -> Result:
         saved.append(kwargs["extra"]["epoch"])
         return real(*args, **kwargs)
 
-    err = io.StringIO()
+    err = _Terminal()  # the progress bar draws only on a terminal
     with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stderr(err):
         mp.setattr(train, "save_training_state", recording)
         summary = main(cfg)
     return Result(cfg, summary=summary, stderr=err.getvalue(), saved_epochs=saved)
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
 
 
 def _shutdown(c) -> None:
@@ -227,7 +234,8 @@ def bc_her(store, offline):
 def resumed(store):
     """A 1-epoch run, then resumed (with the default progress bar) for a second epoch."""
     cfg = _with(custom_config(store), env={"num_envs": 1}, train={"epochs": 1, "cycles": 1, "episodes_per_env": 1,
-                                                                   "state_every": 1, "updates_per_step": 0.1})
+                                                                   "state_every": 1, "updates_per_step": 0.1},
+                log={"keep_state": True})
     first = run_main(cfg)
     r = run_main(_with(cfg, train={"epochs": 2}, log={"resume": first.summary["run_id"], "progress": True}))
     r.extra["first"] = first
@@ -323,6 +331,49 @@ def stacking(store):
 
 
 @pytest.fixture(scope="module")
+def critic(store):
+    """custom_config with the critic options against over-estimation, and the dependencies' notices kept."""
+    import logging
+
+    cfg = _with(custom_config(store), agent={"critics": 2, "critic_layer_norm": True, "q_filter_margin": 0.1,
+                                             "critic_weight_decay": 2e-5}, log={"verbose": True})
+    with pytest.MonkeyPatch.context() as mp:
+        for name in ("TORCHRL_DEMO_VERBOSE", "RL_LOGGING_LEVEL", "MLFLOW_LOGGING_LEVEL"):
+            mp.setenv(name, os.environ.get(name, ""))  # restored after the build
+        levels = {n: logging.getLogger(n).level for n in ("torchrl", "mlflow")}
+        c = build(cfg)
+        r = Result(cfg, c=c)
+        r.extra.update(env=dict(os.environ), levels={n: logging.getLogger(n).level for n in levels})
+        for n, level in levels.items():
+            logging.getLogger(n).setLevel(level)
+    yield r
+    _shutdown(c)
+
+
+@pytest.fixture(scope="module")
+def curriculum(store):
+    """The stacking build with a reverse curriculum over its first demonstration."""
+    from tests.recipes.test_stacking import random_stack2_demos
+
+    random_stack2_demos(store / "stack2_demos_c", 2)
+    cfg = _with(custom_config(store), env={"task": "FetchStack2-v0", "num_envs": 2},
+                demo={"path": str(store / "stack2_demos_c"), "reset_prob": 0.5, "curriculum": "reverse",
+                      "curriculum_demos": 1, "curriculum_step": 7, "curriculum_window": 2, "curriculum_threshold": 0.5},
+                train={"episodes_per_env": 1, "updates_per_step": 0.03})
+    c = build(cfg)
+    yield Result(cfg, c=c)
+    _shutdown(c)
+
+
+def _check_curriculum(r: Result, get) -> bool:
+    schedule = r.c.env.transform.curriculum
+    return (schedule == r.c.curriculum and schedule.num_demos == r.cfg.demo.curriculum_demos == 1
+            and schedule.step_size == r.cfg.demo.curriculum_step and schedule.window == r.cfg.demo.curriculum_window
+            and schedule.threshold == r.cfg.demo.curriculum_threshold and schedule.start.tolist() == [50 - 7]
+            and get("stacking").c.env.transform.curriculum is None and get("stacking").c.curriculum is None)
+
+
+@pytest.fixture(scope="module")
 def wrong_length(store):
     cfg = _with(custom_config(store), env={"max_episode_steps": 40}, train={"updates_per_step": 0.025})
     with pytest.raises(ValueError) as err:
@@ -381,7 +432,7 @@ def _check_resume(r: Result, get) -> bool:
     return (
         r.summary["run_id"] == first.summary["run_id"] and r.summary["epochs"] == 1
         and r.summary["history"][0]["train/epoch"] == 2 and r.summary["env_steps"] == 2 * per_epoch
-        and r.summary["updates"] == 2 * first.summary["updates"] and steps == [per_epoch, 2 * per_epoch]
+        and r.summary["updates"] == 2 * first.summary["updates"] and steps == [0, per_epoch, 2 * per_epoch]
     )
 
 
@@ -423,6 +474,16 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
     "agent.critic_lr": ("built", lambda r, get: r.c.optim.critic.param_groups[0]["lr"] == r.cfg.agent.critic_lr),
     "agent.weight_decay": ("built", lambda r, get: all(
         o.param_groups[0]["weight_decay"] == r.cfg.agent.weight_decay for o in (r.c.optim.actor, r.c.optim.critic))),
+    # the critic's own, beside the actor's agent.weight_decay
+    "agent.critic_weight_decay": ("critic", lambda r, get: r.c.optim.critic.param_groups[0]["weight_decay"]
+                                  == r.cfg.agent.critic_weight_decay != r.c.optim.actor.param_groups[0]["weight_decay"]),
+    "agent.critics": ("critic", lambda r, get: type(r.c.loss.critic.net).__name__ == "QEnsemble"
+                      and len(r.c.loss.critic.net.nets) == r.cfg.agent.critics
+                      and len(r.c.loss.target_critic.net.nets) == r.cfg.agent.critics),
+    "agent.critic_layer_norm": ("critic", lambda r, get: all(
+        any(isinstance(m, torch.nn.LayerNorm) for m in net) for net in r.c.loss.critic.net.nets)
+        and not any(isinstance(m, torch.nn.LayerNorm) for m in r.c.loss.actor.net.modules())),
+    "agent.q_filter_margin": ("critic", lambda r, get: r.c.loss.q_filter_margin == r.cfg.agent.q_filter_margin),
     "agent.action_l2": ("built", lambda r, get: r.c.loss.action_l2 == r.cfg.agent.action_l2),
     # on (the default) the clip follows the task reward's range: [-1/(1-gamma), 0] on Fetch
     "agent.clip_target": ("built", lambda r, get: r.c.loss.target_range is None and not r.cfg.agent.clip_target
@@ -445,6 +506,11 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
     # on the training env only: evaluation episodes start from the env's own resets
     "demo.reset_prob": ("stacking", lambda r, get: type(r.c.env.transform).__name__ == "DemoStateReset"
                         and r.c.env.transform.p == r.cfg.demo.reset_prob and type(r.c.eval_env).__name__ == "FetchEnv"),
+    "demo.curriculum": ("curriculum", _check_curriculum),
+    "demo.curriculum_demos": ("curriculum", _check_curriculum),
+    "demo.curriculum_step": ("curriculum", _check_curriculum),
+    "demo.curriculum_window": ("curriculum", _check_curriculum),
+    "demo.curriculum_threshold": ("curriculum", _check_curriculum),
     "demo.batch_size": ("demo", lambda r, get: r.c.demos._batch_size == r.last["train/demo_rows"] == r.cfg.demo.batch_size),
     "demo.collect_missing": ("offline", lambda r, get: json.loads(
         (r.extra["demo_dir"] / "metadata.json").read_text())["num_episodes"] == 100),
@@ -465,7 +531,7 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
     # offline: no env steps, no collector, metrics against the update count
     "train.collect": ("offline", lambda r, get: r.c.collector is None and r.summary["env_steps"] == 0
                       and [m.step for m in mlflow.MlflowClient(r.cfg.log.tracking_uri).get_metric_history(
-                          r.summary["run_id"], "eval/success_rate")] == [10, 20]
+                          r.summary["run_id"], "eval/success_rate")] == [0, 10, 20]
                       and "train/success_rate" not in r.last and "loss/value" not in r.last),
     "train.seed": ("built", _check_seed),
     # a worker process collects, and the run is the one its config describes
@@ -491,12 +557,20 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
         r.run.info.experiment_id).name == r.cfg.log.experiment),
     "log.run_name": ("ran", lambda r, get: r.run.info.run_name == r.cfg.log.run_name),
     "log.method": ("ran", lambda r, get: r.run.data.tags["method"] == r.cfg.log.method),
+    # the preset tag, and the variant the report groups by: the preset and the flags that differ from it
+    "log.preset": ("ran", lambda r, get: r.run.data.tags["preset"] == r.cfg.log.preset
+                   and r.run.data.tags["variant"].startswith("reach-her --agent.action-l2 0.5 ")),
+    "log.verbose": ("critic", lambda r, get: r.extra["env"]["RL_LOGGING_LEVEL"] == "INFO"
+                    and r.extra["levels"] == {"torchrl": 20, "mlflow": 20}),
     "log.group": ("ran", lambda r, get: r.run.data.tags["group"] == r.cfg.log.group),
     "log.out_dir": ("ran", lambda r, get: (Path(r.cfg.log.out_dir) / r.summary["run_id"] / "checkpoint.pt").exists()),
     # no bar; the default draws one (the resumed scenario keeps it)
     "log.progress": ("ran", lambda r, get: not _BAR.search(r.stderr) and get("resumed").cfg.log.progress
                      and _BAR.search(get("resumed").stderr) is not None),
     "log.video_every": ("video", _check_video),
+    # a finished run without its state; the default keeps it for a later --log.resume
+    "log.keep_state": ("ran", lambda r, get: not (r.run_dir / "state").exists() and (r.run_dir / "best.pt").exists()
+                       and (get("resumed").run_dir / "state").exists()),
     "log.resume": ("resumed", _check_resume),
 }
 
@@ -525,8 +599,9 @@ def test_a_run_logs_its_config_metrics_and_artifacts(ran):
     client = mlflow.MlflowClient(ran.cfg.log.tracking_uri)
     artifacts = [a.path for a in client.list_artifacts(run_id, "checkpoints")]
     assert "checkpoints/checkpoint.pt" in artifacts and "checkpoints/best.pt" in artifacts
-    assert [a.path for a in client.list_artifacts(run_id, "plots")] == ["plots/learning_curve.png"]
-    assert len((ran.run_dir / "metrics.jsonl").read_text().splitlines()) == 2  # every epoch, also locally
+    assert client.list_artifacts(run_id, "plots") == []  # the curve is MLflow's own chart
+    # the starting policy's evaluation and every epoch, also locally
+    assert len((ran.run_dir / "metrics.jsonl").read_text().splitlines()) == 1 + ran.cfg.train.epochs
 
 
 def test_updates_per_cycle_follow_the_env_steps(store):
@@ -562,7 +637,7 @@ def test_method_presets_differ_only_where_the_paper_says():
     # lambda_bc None: the loss weighs BC by 1/N_D of each batch, which follows --demo.batch-size
     assert (ours["agent.lambda_rl"], ours["agent.lambda_bc"], ours["agent.q_filter"]) == (1e-3, None, True)
     # the paper's Training Details: uniform +-10 % noise, random actions with p = 0.1; its L2 5e-3 only in
-    # ours-paper (measured to stop learning at the ours presets' budget: docs/results.md, issue 14)
+    # ours-paper (measured to stop learning at the ours presets' budget: docs/results.md)
     assert (ours["explore.noise"], ours["explore.noise_scale"], ours["explore.random_eps"]) == ("uniform", 0.1, 0.1)
     assert ours["agent.weight_decay"] == 0.0 and flatten(cli(["pick-and-place-ours-paper"]))["agent.weight_decay"] == 5e-3
     her = flatten(cli(["pick-and-place-her"]))
@@ -571,6 +646,8 @@ def test_method_presets_differ_only_where_the_paper_says():
         "no-qfilter": {"agent.q_filter": False, "log.method": "no_qfilter"},
         "no-her": {"her.k": 0.0, "log.method": "no_her"},
         "ours-resets": {"demo.reset_prob": 0.5, "log.method": "ours_resets"},
+        "ours-reverse": {"demo.reset_prob": 0.5, "demo.curriculum": "reverse", "demo.curriculum_demos": 20,
+                         "log.method": "ours_reverse"},
         "ours-baselines": {"explore.noise": "gaussian", "explore.noise_scale": 0.2, "explore.random_eps": 0.3,
                            "log.method": "ours_baselines"},
         "bc": {"her.k": 0.0, "agent.lambda_rl": 0.0, "agent.lambda_bc": 1.0, "agent.q_filter": False,
@@ -579,14 +656,16 @@ def test_method_presets_differ_only_where_the_paper_says():
     }
     for name, changes in expected.items():
         cfg = flatten(cli([f"pick-and-place-{name}"]))
-        assert {k: v for k, v in cfg.items() if ours[k] != v} == changes, name
+        assert cfg["log.preset"] == f"pick-and-place-{name}"  # the CLI records which preset it started from
+        assert {k: v for k, v in cfg.items() if ours[k] != v and k != "log.preset"} == changes, name
     # bc-her needs a checkpoint that exists (any file: only build() reads it)
     bc_her = flatten(cli(["pick-and-place-bc-her", "--agent.init-actor", __file__]))
-    assert {k: v for k, v in bc_her.items() if her[k] != v} == {"log.method": "bc_her", "agent.init_actor": __file__}
+    assert {k: v for k, v in bc_her.items() if her[k] != v and k != "log.preset"} == {
+        "log.method": "bc_her", "agent.init_actor": __file__}
     paper = flatten(cli(["pick-and-place-ours-paper"]))
     assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] is None
     assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper",
-                            "ours-resets", "ours-baselines"}
+                            "ours-resets", "ours-baselines", "ours-reverse"}
     # ours-baselines explores as her does
     base = flatten(cli(["pick-and-place-ours-baselines"]))
     assert all(base[f"explore.{k}"] == her[f"explore.{k}"] for k in ("noise", "noise_scale", "random_eps"))
@@ -701,3 +780,40 @@ def test_evaluate_counts_the_blocks_at_their_goals_at_the_final_step():
     out = evaluate(Ending(), None, 3, 4, reward_fn=StackReward(2))
     assert out["blocks_at_goal"] == 1.0 and out["success_rate"] == 1 / 3
     assert evaluate(Ending(), None, 2, 4, reward_fn=StackReward(2))["blocks_at_goal"] == 0.5  # first 2 episodes
+
+
+def test_the_starting_policy_is_evaluated_at_step_0_and_is_best_until_beaten(ran):
+    client = mlflow.MlflowClient(ran.cfg.log.tracking_uri)
+    history = sorted(client.get_metric_history(ran.summary["run_id"], "eval/success_rate"), key=lambda m: m.step)
+    assert history[0].step == 0 and len(history) == ran.cfg.train.epochs + 1
+    best = torch.load(ran.run_dir / "best.pt", weights_only=True)["extra"]
+    values = [m.value for m in history]
+    # best.pt: the first evaluation that no later one beat, the starting policy included
+    assert best["epoch"] == values.index(max(values)) and best["best"] == max(values)
+
+
+def test_a_run_fills_mlflow_context_tags_and_records_its_config_and_checkpoints(ran):
+    client = mlflow.MlflowClient(ran.cfg.log.tracking_uri)
+    tags = ran.run.data.tags
+    assert tags["mlflow.source.name"] == "python -m recipes.train" and tags["mlflow.user"]
+    assert tags["mlflow.source.git.commit"] == tags["git_commit"].removesuffix("+dirty")
+    assert tags["current/train.epochs"] == str(ran.cfg.train.epochs)
+    config = [a.path for a in client.list_artifacts(ran.summary["run_id"], "config")]
+    assert config == ["config/config.json"]
+    assert json.loads((ran.run_dir / "config.json").read_text())["agent.gamma"] == ran.cfg.agent.gamma
+    checkpoints = sorted(a.path for a in client.list_artifacts(ran.summary["run_id"], "checkpoints"))
+    assert checkpoints == ["checkpoints/best.pt", "checkpoints/checkpoint.pt"]
+
+
+def test_the_demo_set_is_recorded_with_a_content_hash(demo, tmp_path):
+    import shutil
+
+    from recipes.train import demo_set_digest
+
+    tags = demo.run.data.tags
+    assert tags["demo_sha256"] == demo_set_digest(demo.cfg.demo.path) and tags["demo_task"] == "FetchReach-v4"
+    copy = tmp_path / "copy"
+    shutil.copytree(demo.cfg.demo.path, copy)
+    assert demo_set_digest(copy) == tags["demo_sha256"]  # the contents, not the path
+    (copy / "episodes" / "action.memmap").write_bytes(b"\0" * (copy / "episodes" / "action.memmap").stat().st_size)
+    assert demo_set_digest(copy) != tags["demo_sha256"]

@@ -1,4 +1,4 @@
-"""The fast update step (torchrl_demo.trainers.update, issue 11): one draw per buffer for all the
+"""The fast update step (torchrl_demo.trainers.update): one draw per buffer for all the
 steps of a cycle and the critic targets of all steps computed before the first, against a plain
 reference loop that draws and computes per step; and its bfloat16 mode.
 

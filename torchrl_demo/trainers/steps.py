@@ -117,7 +117,7 @@ def update(
     """``num_updates`` gradient steps on batches from ``buffer`` (plus ``demo_batch_size`` rows of
     ``demo_buffer`` per batch, flagged ``is_demo``), then one target update (``loss.polyak``).
 
-    How it is fast (issue 11, bench/train_throughput.py) without changing what is computed:
+    How it is fast (bench/train_throughput.py) without changing what is computed:
 
     - the batches of all the steps are drawn in one call per buffer (``num_updates * batch_size``
       rows, at most ``max_rows`` per call): the same distribution as one draw per step (every row
