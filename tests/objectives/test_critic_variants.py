@@ -157,3 +157,29 @@ def test_the_recipe_options_reach_the_critic_and_the_loss(tmp_path):
             c.collector.shutdown()
         c.env.close()
         c.eval_env.close()
+
+
+def test_under_bfloat16_autocast_the_q_filter_decides_as_in_float32():
+    # |Q| near 20 with action-dependent differences of about 0.01: a bfloat16 Q (spacing 0.125 there) ties
+    # almost every comparison, and the strict filter then rejects the ties (acceptance 0.50 -> 0.03)
+    torch.manual_seed(0)
+    _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(64, 64), critics=2)
+    with torch.no_grad():
+        for net in critic.net.nets:
+            net[-1].weight.mul_(0.5)
+            net[-1].bias.fill_(-20.0)
+    loss = GoalDDPGLoss(actor, critic, lambda_bc=None, gamma=0.98)
+    td = batch(B=1024, demo=torch.ones(1024, dtype=torch.bool))
+
+    def decisions(autocast: bool):
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            _, q_pi = loss.actor_terms(td)
+            q = critic(td["observation"], td["desired_goal"], td["action"]).amin(-1, keepdim=True)
+            target = loss.value_target(td)
+        assert q.dtype == q_pi.dtype == target.dtype == torch.float32
+        return q_filter(q, q_pi)
+
+    exact, mixed = decisions(False), decisions(True)
+    assert 0.3 < exact.float().mean() < 0.7  # a filter with work to do
+    assert (exact == mixed).float().mean() >= 0.98
+    assert abs(exact.float().mean() - mixed.float().mean()) < 0.02

@@ -86,10 +86,24 @@ class GoalCritic(nn.Module):
 
     def forward(self, observation: torch.Tensor, desired_goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         a = (action - self.scale.center) / self.scale.half_range
-        return self.net(torch.cat([self.obs_norm(observation), self.goal_norm(desired_goal), a], -1))
+        x = torch.cat([self.obs_norm(observation), self.goal_norm(desired_goal), a], -1)
+        nets = self.net.nets if isinstance(self.net, QEnsemble) else [self.net]
+        return torch.cat([_float32_output(net, x) for net in nets], -1)
 
     def target_copy(self) -> "GoalCritic":
         return GoalCritic(_clone_net(self.net), self.obs_norm, self.goal_norm, self.scale)
+
+
+def _float32_output(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``net(x)`` whose output layer runs in float32 even under ``torch.autocast``: a bfloat16 Q value
+    has a spacing of 0.06-0.125 at |Q| of 10-30, as large as the Q differences the Q-filter compares and
+    the TD errors the critic learns from, so the last layer and every Q value stay float32 (the hidden
+    layers keep autocast's speed)."""
+    if not isinstance(net, nn.Sequential) or not torch.is_autocast_enabled(x.device.type):
+        return net(x)
+    hidden = net[:-1](x)
+    with torch.autocast(x.device.type, enabled=False):
+        return net[-1](hidden.float())
 
 
 def _clone_net(net: nn.Module) -> nn.Module:
