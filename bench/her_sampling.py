@@ -302,7 +302,8 @@ def main() -> None:
         print(f"  {'PackedTensorStorage.get':<26} size={size:>9,}: {ms(get):6.3f} ms")
     if "torchrl" not in args.skip:
         small = min(args.sizes)
-        print(f"  torchrl.HERReplayBuffer    size={small:>9,}, full and written again: {torchrl_full_rewrite(small, torch.Generator().manual_seed(1))}")
+        rewrite = torchrl_full_rewrite(small, torch.Generator().manual_seed(1))
+        print(f"  torchrl.HERReplayBuffer    size={small:>9,}, full and written again: {rewrite}")
 
     def ratios(title, table, key):
         print(title)

@@ -26,7 +26,6 @@ import time
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 
 from torchrl_demo.modules import make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, torchrl_method_loss, value_bounds

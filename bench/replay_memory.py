@@ -188,10 +188,10 @@ def _bits(t: torch.Tensor) -> torch.Tensor:
 def real_layout(task: str) -> dict:
     """Keys, shapes and dtypes of one flattened collector batch of ``task``, its episode length,
     and how many of its rows a ``SharedNextStorage`` stores once (checks the real data chains)."""
-    import envs  # noqa: F401  registers FetchStack{N}-v0
     from torchrl.collectors import Collector
     from torchrl.envs.utils import RandomPolicy
 
+    import envs  # noqa: F401  registers FetchStack{N}-v0
     from torchrl_demo.envs import make_fetch_env
     from torchrl_demo.trainers.steps import split_episodes
 
@@ -339,7 +339,8 @@ def memory(layouts: dict, sizes: list[int], tmp: Path) -> None:
                 for kind, r in res.items():
                     if kind != "PackedTensorStorage":
                         print(
-                            f"    {kind} / PackedTensorStorage: bytes per transition {r['storage_bytes'] / p['storage_bytes']:.2f}x, "
+                            f"    {kind} / PackedTensorStorage: bytes per transition "
+                            f"{r['storage_bytes'] / p['storage_bytes']:.2f}x, "
                             f"resident growth {r['grown'] / p['grown']:.2f}x"
                         )
 
@@ -388,7 +389,8 @@ def speed(layout: dict, size: int, batch: int, cycles: int, repeats: int) -> Non
     check("after the timed writes and samples")
     m = {kind: {key: statistics.median(v) * 1e3 for key, v in per_kind[kind].items()} for kind in kinds}
     for kind in kinds:
-        print(f"    {kind:<20} median: cycle {m[kind]['cycle']:7.2f} ms, extend {m[kind]['extend']:6.3f} ms, sample {m[kind]['sample']:6.3f} ms")
+        print(f"    {kind:<20} median: cycle {m[kind]['cycle']:7.2f} ms, extend {m[kind]['extend']:6.3f} ms, "
+              f"sample {m[kind]['sample']:6.3f} ms")
     p, q = m["PackedTensorStorage"], m["SharedNextStorage"]
     print(
         f"    Shared / Packed: cycle {statistics.median(ratios):.3f} (median of repeats; min {min(ratios):.3f}, "

@@ -29,15 +29,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tensordict import TensorDict  # noqa: E402
 from torchrl.data import TensorDictReplayBuffer  # noqa: E402
 
+from bench.her_sampling import ACT, GOAL, OBS, T  # noqa: E402  (FetchPush/PickAndPlace-shaped data)
+from bench.her_sampling import episodes as her_episodes  # noqa: E402
 from torchrl_demo.data import HERSampler, PackedTensorStorage  # noqa: E402
 from torchrl_demo.data.demos import make_demo_buffer  # noqa: E402
 from torchrl_demo.envs import SparseGoalReward  # noqa: E402
 from torchrl_demo.modules import make_actor_critic  # noqa: E402
 from torchrl_demo.objectives import GoalDDPGLoss  # noqa: E402
 from torchrl_demo.trainers import DDPGOptimizers, update  # noqa: E402
-
-from bench.her_sampling import ACT, GOAL, OBS, T  # noqa: E402  (FetchPush/PickAndPlace-shaped data)
-from bench.her_sampling import episodes as her_episodes  # noqa: E402
 
 BATCHES = ((256, 128), (1024, 128), (4096, 0))
 

@@ -75,7 +75,7 @@ def her(task: str) -> Config:
 # probability 0.1 at every step, and the noise process N is uniform over +-10% of the maximum value of
 # each action dimension"; "L2 regularization with the coefficient 5e-3" (Adam weight_decay on both
 # networks: the gradient of tf's l2_regularizer(5e-3), docs/differences.md item 5). The ``ours`` presets
-# leave the L2 out: measured on FetchPickAndPlace-v4 (docs/results.md, Fetch tasks with person-like demonstrations), with it the actor cannot
+# leave the L2 out: measured on FetchPickAndPlace-v4 (docs/results.md, person-like demonstrations), with it the actor cannot
 # fit the demonstrations (BC error 0.23-0.30 after 35,000 env steps against 0.07-0.09 without) and two
 # seeds ended at 0.18 and 0.28 after 60,000 env steps, where the same runs without it learn.
 PAPER_EXPLORATION = {"noise": "uniform", "noise_scale": 0.1, "random_eps": 0.1}

@@ -289,7 +289,8 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
         "",
         "Steps: env steps, or updates for offline runs; wall: MLflow start to end (including any pause before a resume).",
         "",
-        "| method | task | seed | run name | run id | steps | final (re-eval) | best.pt (re-eval) | best epoch | last epoch | epochs | wall (s) |",
+        "| method | task | seed | run name | run id | steps | final (re-eval) | best.pt (re-eval) | best epoch | last epoch "
+        "| epochs | wall (s) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 

@@ -269,6 +269,22 @@ class _Remote:
         local.mark_uploaded(entry, uri, version)
         return True
 
+    def push_datasets(self, local: LocalRun, uri: str) -> int:
+        """Logs each recorded input dataset (``Tracker.log_dataset``) the MLflow run on ``uri`` lacks as an
+        MLflow input (the run page's Datasets); returns how many it sent."""
+        from mlflow.entities import Dataset, DatasetInput, InputTag
+
+        pending = [d for d in local.meta.get("datasets", []) if uri not in d.get("uploaded", [])]
+        if pending:
+            inputs = [DatasetInput(Dataset(name=d["name"], digest=d["digest"], source_type="local", source=d["source"],
+                                           profile=json.dumps(d["profile"])),
+                                   tags=[InputTag("mlflow.data.context", d["context"])]) for d in pending]
+            self.client.log_inputs(self.run_id, datasets=inputs)
+            for d in pending:
+                d.setdefault("uploaded", []).append(uri)
+            local.save()
+        return len(pending)
+
     def push_status(self, status: str, end_time: int | None) -> None:
         if status == "RUNNING":
             if not self.fresh:  # a created run is running already
@@ -306,6 +322,7 @@ def _push_all(remote: _Remote, local: LocalRun, uri: str) -> dict[str, Any]:
         "params": remote.push_params({k: str(v) for k, v in local.meta["params"].items()}),
         "tags": remote.push_tags({"local_run_id": local.meta["run_id"], **local.meta["tags"]}),
         "metric_values": remote.push_metrics(local.rows),
+        "datasets": remote.push_datasets(local, uri),
         "artifacts": 0,
         "missing_artifacts": [],
     }
@@ -580,6 +597,17 @@ class Tracker(Logger):
         self.set_tags(tags)
         return n
 
+    def log_dataset(self, name: str, *, digest: str, source: str, profile: Mapping[str, Any],
+                    context: str = "training") -> None:
+        """Records an input dataset of the run (e.g. a demo set: its path, content digest and a profile of
+        task, episodes, success rate), shown in MLflow's Datasets column; kept in ``tracking.json`` and
+        uploaded with the rest when the store is reachable."""
+        entry = {"name": str(name), "digest": str(digest)[:36], "source": str(source), "profile": dict(profile),
+                 "context": context}
+        self.local.meta.setdefault("datasets", []).append(entry)
+        self.local.save()
+        self._upload("logging a dataset", lambda r: r.push_datasets(self.local, self.tracking_uri))
+
     def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
         """Logs the file ``path`` under ``artifact_path`` (recorded in ``tracking.json`` for a later upload)."""
         path = Path(path)
@@ -600,7 +628,8 @@ class Tracker(Logger):
         if video.ndim != 4 or video.shape[1] not in (1, 3):
             raise ValueError(f"log_video: expected a [T, C, H, W] video with 1 or 3 channels, got shape {tuple(video.shape)}.")
         frames = [frame.permute(1, 2, 0).cpu().numpy() for frame in video]
-        gif = save_gif(frames, self.run_dir / "videos" / (f"{name}_step_{step:04d}.gif" if step is not None else f"{name}.gif"), fps=fps)
+        file = f"{name}_step_{step:04d}.gif" if step is not None else f"{name}.gif"
+        gif = save_gif(frames, self.run_dir / "videos" / file, fps=fps)
         self.log_artifact(gif, "videos")
 
     def log_histogram(self, name: str, data: Sequence, **kwargs):

@@ -38,22 +38,29 @@ from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
 from torchrl_demo.envs import (
-    DEMO_SOURCE_KEY, DEMO_START_KEY, STACK_TASKS, DemoStateReset, FetchEnv, ReverseCurriculum, fetch_reward_fn,
-    make_fetch_env, parse_stack_task,
+    DEMO_SOURCE_KEY,
+    DEMO_START_KEY,
+    STACK_TASKS,
+    DemoStateReset,
+    FetchEnv,
+    ReverseCurriculum,
+    fetch_reward_fn,
+    make_fetch_env,
+    parse_stack_task,
 )
 from torchrl_demo.envs.fetch import _stack_spec, register_fetch_envs
 from torchrl_demo.envs.stack_layout import same_world
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
 from torchrl_demo.trainers import (
-    SeedTree,
-    find_training_state,
-    read_checkpoint,
     DDPGOptimizers,
+    SeedTree,
     evaluate,
     final_step_success,
+    find_training_state,
     load_actor,
     load_training_state,
+    read_checkpoint,
     render_episode,
     save_checkpoint,
     save_gif,
@@ -161,7 +168,8 @@ def build(cfg: Config, segment: int = 0) -> Components:
         cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
         seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
     )
-    eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs, seed=seeds.env_seeds("eval_env", cfg.eval.num_envs, segment))
+    eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs,
+                              seed=seeds.env_seeds("eval_env", cfg.eval.num_envs, segment))
     policy, actor, critic = make_networks(
         env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip,
         task=cfg.env.task, actor=cfg.agent.actor, critics=cfg.agent.critics,
@@ -558,6 +566,9 @@ def _train(cfg: Config, c: Components) -> dict:
         tracker.log_hparams(flatten(cfg))
         if c.demo_metadata is not None:
             tracker.log_artifact(Path(cfg.demo.path) / "metadata.json", "demos")
+            tracker.log_dataset(Path(cfg.demo.path).name, digest=tags["demo_sha256"], source=str(cfg.demo.path),
+                                profile={"task": c.demo_metadata["task"], "episodes": c.demo_metadata["num_episodes"],
+                                         "success_rate": c.demo_metadata["success_rate"]})
         config_file = tracker.run_dir / "config.json"
         config_file.write_text(json.dumps(flatten(cfg), indent=1, default=str) + "\n")
         tracker.log_artifact(config_file, "config")
@@ -582,7 +593,8 @@ def _train(cfg: Config, c: Components) -> dict:
     # seconds of the training loop per part (summary["timing"], time/share/* metrics; bench/train_throughput.py)
     timing = dict.fromkeys(("simulation", "replay_sampling", "update_math", "target_update", "evaluation"), 0.0)
     autocast = {"float32": None, "bfloat16": torch.bfloat16}[precision]
-    bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=None if cfg.log.progress else True)  # None: off where stderr is no terminal
+    # disable=None: tqdm turns itself off where stderr is no terminal
+    bar = tqdm.trange(start_epoch, cfg.train.epochs, desc="epoch", disable=None if cfg.log.progress else True)
     batches = iter(c.collector) if c.collector is not None else None
     # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
     learn_from, agent_rows, demo_rows = (

@@ -173,7 +173,8 @@ def _dry_run(argv: list[str], where: str) -> None:
         if sub == "train":
             return _dry_run(["python", "-m", "recipes.train", *(args or _run_sh_default_train_args())], where)
         if sub == "test":
-            markers = {m.split(":")[0] for m in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]["markers"]}
+            ini = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+            markers = {m.split(":")[0] for m in ini["markers"]}
             for flag, expr in zip(args, args[1:]):
                 if flag == "-m":
                     unknown = set(re.findall(r"\w+", expr)) - {"and", "or", "not"} - markers

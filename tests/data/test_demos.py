@@ -7,7 +7,8 @@ import pytest
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from tests.data.test_her import GOAL, episodes as her_episodes
+from tests.data.test_her import GOAL
+from tests.data.test_her import episodes as her_episodes
 from torchrl_demo.data import HERSampler
 from torchrl_demo.data.demos import DemoSetError, load_demo_set, make_demo_buffer, sample_mixed, save_demo_set
 from torchrl_demo.envs import SparseGoalReward
@@ -52,7 +53,8 @@ def test_round_trip_is_identical(tmp_path):
 
 def test_wrong_task(tmp_path):
     save(tmp_path / "set")
-    with pytest.raises(DemoSetError, match=r"metadata.json: demos of task 'FetchPush-v4', but they are used with 'FetchSlide-v4'"):
+    with pytest.raises(DemoSetError,
+                       match=r"metadata.json: demos of task 'FetchPush-v4', but they are used with 'FetchSlide-v4'"):
         load_demo_set(tmp_path / "set", task="FetchSlide-v4")
 
 

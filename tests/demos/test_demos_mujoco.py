@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from demos.collect import collect, main as collect_main
+from demos.collect import collect
+from demos.collect import main as collect_main
 from demos.scripted import DEFAULT_QUALITY
 from torchrl_demo.data.demos import DemoSetError, load_demo_set
 from torchrl_demo.envs import FETCH_TASKS, FetchEnv
@@ -28,7 +29,8 @@ def test_collection_is_deterministic_and_only_success_filters():
     a, _, _ = collect("FetchPush-v4", 3, quality=DEFAULT_QUALITY["FetchPush-v4"], seed=5, progress=False)
     b, _, _ = collect("FetchPush-v4", 3, quality=DEFAULT_QUALITY["FetchPush-v4"], seed=5, progress=False)
     assert torch.equal(a["action"], b["action"]) and torch.equal(a["sim_state"], b["sim_state"])
-    ok, stats, _ = collect("FetchSlide-v4", 2, quality=DEFAULT_QUALITY["FetchSlide-v4"], seed=0, only_success=True, progress=False)
+    ok, stats, _ = collect("FetchSlide-v4", 2, quality=DEFAULT_QUALITY["FetchSlide-v4"], seed=0, only_success=True,
+                           progress=False)
     assert (ok["next", "is_success"][:, -1] == 1).all() and stats["attempts"] > 2
 
 

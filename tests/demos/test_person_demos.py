@@ -8,7 +8,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from demos.collect import collect, episode_seed, failure_cause, main as collect_main, record_episode
+from demos.collect import collect, episode_seed, failure_cause, record_episode
+from demos.collect import main as collect_main
 from demos.scripted import (
     DEFAULT_PERSON_QUALITY,
     PersonPickAndPlaceDemonstrator,

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 import envs  # noqa: F401  (registers FetchStack*)
-from demos.collect import collect, main as collect_main
+from demos.collect import collect
+from demos.collect import main as collect_main
 from demos.scripted import DEFAULT_QUALITY, StackDemonstrator, StackQuality, make_demonstrator
 from torchrl_demo.data.demos import DemoSetError, load_demo_set, save_demo_set
 from torchrl_demo.envs import FetchEnv, stack_obs_dim

@@ -169,7 +169,8 @@ def test_corrupt_and_mismatched_checkpoints_are_clear_errors(tmp_path):
         load_checkpoint(bad, loss=loss)
     _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(16,))
     other = GoalDDPGLoss(actor, critic, lambda_bc=0.0)
-    with pytest.raises(ValueError, match=r"(?s)ok.pt does not match these networks/optimisers: .*size mismatch for actor.net.0.weight"):
+    with pytest.raises(ValueError,
+                       match=r"(?s)ok.pt does not match these networks/optimisers: .*size mismatch for actor.net.0.weight"):
         load_checkpoint(path, loss=other)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.pt", loss=loss)

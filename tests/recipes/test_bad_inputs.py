@@ -1,7 +1,6 @@
 """Every input a user can get wrong ends the real CLI with one line naming it, exit status 2, within
 seconds, and with no process left behind, under the presets' default (async) collector."""
 
-import json
 import os
 import shutil
 import signal
@@ -42,7 +41,8 @@ def inputs(tmp_path_factory):
     obs[3] = np.nan
     obs.flush()
     episodes, meta = load_demo_set(push)
-    save_demo_set(d / "nosim", episodes.exclude("is_success", "sim_state", "sim_goal", ("next", "sim_state"), ("next", "sim_goal")),
+    sim = ("is_success", "sim_state", "sim_goal", ("next", "sim_state"), ("next", "sim_goal"))
+    save_demo_set(d / "nosim", episodes.exclude(*sim),
                   task="FetchPush-v4", generator={"name": "test"}, seed=0)
     (d / "garbage.pt").write_bytes(b"not a checkpoint")
     _, actor, critic = make_actor_critic(10, 3, -torch.ones(4), torch.ones(4), hidden=(8,))

@@ -100,6 +100,7 @@ def test_the_demo_reset_fraction_is_counted_wherever_the_env_runs(tmp_path, coll
                               train=dataclasses.replace(cfg.train, epochs=2))
     summary = main(cfg)
     rows = [json.loads(line) for line in (tmp_path / "runs" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()]
+    rows = [r for r in rows if r["step"] > 0]  # the epochs (step 0: the starting policy's evaluation)
     assert [r["train/demo_reset_fraction"] for r in rows] == [1.0, 1.0]  # every training episode started at a demo state
 
 

@@ -710,7 +710,8 @@ def test_cli_presets_and_overrides():
     cfg = cli(["push-paper", "--train.batch-size", "512", "--her.k", "2"])
     assert cfg.env.task == "FetchPush-v4" and cfg.agent.hidden == (256, 256, 256, 256)
     assert cfg.train.batch_size == 512 and cfg.her.k == 2.0 and cfg.explore.noise == "uniform"
-    assert set(presets()) >= {"reach-her", "push-her", "slide-paper", "pick-and-place-paper", "pick-and-place-ours", "push-bc", "slide-no-her"}
+    assert set(presets()) >= {"reach-her", "push-her", "slide-paper", "pick-and-place-paper", "pick-and-place-ours", "push-bc",
+                              "slide-no-her"}
 
 
 def test_help_documents_every_option():
@@ -812,6 +813,10 @@ def test_the_demo_set_is_recorded_with_a_content_hash(demo, tmp_path):
 
     tags = demo.run.data.tags
     assert tags["demo_sha256"] == demo_set_digest(demo.cfg.demo.path) and tags["demo_task"] == "FetchReach-v4"
+    (dataset,) = [d.dataset for d in demo.run.inputs.dataset_inputs]  # MLflow's Datasets column
+    assert dataset.digest == tags["demo_sha256"][:36] and dataset.source == demo.cfg.demo.path
+    assert json.loads(dataset.profile) == {"task": "FetchReach-v4", "episodes": 2,
+                                           "success_rate": float(tags["demo_success_rate"])}
     copy = tmp_path / "copy"
     shutil.copytree(demo.cfg.demo.path, copy)
     assert demo_set_digest(copy) == tags["demo_sha256"]  # the contents, not the path

@@ -8,15 +8,13 @@ The reference is written here from the loss's public pieces (one ``sample_mixed`
 
 from __future__ import annotations
 
-import copy
-
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 
 from torchrl_demo.data import HERSampler, PackedTensorStorage
-from torchrl_demo.data.demos import IS_DEMO_KEY, make_demo_buffer, sample_mixed
+from torchrl_demo.data.demos import IS_DEMO_KEY, make_demo_buffer
 from torchrl_demo.envs import SparseGoalReward
 from torchrl_demo.modules import make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss

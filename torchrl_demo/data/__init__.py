@@ -1,7 +1,12 @@
 """Replay: hindsight relabelling, packed storage, demonstration sets and buffers."""
 
 from torchrl_demo.data.demos import (
-    IS_DEMO_KEY, DemoSetError, load_demo_set, make_demo_buffer, sample_mixed, save_demo_set,
+    IS_DEMO_KEY,
+    DemoSetError,
+    load_demo_set,
+    make_demo_buffer,
+    sample_mixed,
+    save_demo_set,
 )
 from torchrl_demo.data.her import HER_STRATEGIES, HERSampler, episode_bounds, her_goal_offsets
 from torchrl_demo.data.storage import PackedTensorStorage

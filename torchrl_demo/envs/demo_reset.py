@@ -155,7 +155,6 @@ class DemoStateReset(Transform):
 
     def _check(self, env) -> None:
         from torchrl_demo.envs.sim_state import sim_state_size
-
         from torchrl_demo.envs.stack_layout import same_world
 
         if not same_world(env.task, self.task):  # a stacking task's sparse and step ids share one world

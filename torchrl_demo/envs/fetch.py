@@ -92,8 +92,9 @@ class FetchEnv(EnvBase):
     ``desired_goal``, ``is_success`` (``info["is_success"]``); ``reward`` ``[..., 1]``;
     ``done``/``terminated``/``truncated`` ``[..., 1]``. Episodes are truncated by gymnasium's
     ``TimeLimit`` (50 steps; ``50 * (N - 1)`` for ``FetchStack{N}``, N > 1) and never
-    terminated. ``set_seed(s)`` seeds copy ``i`` with ``s + i`` at its next reset; :meth:`seed_copies` gives each copy a seed of its own (independent streams,
-    e.g. from :class:`~torchrl_demo.trainers.SeedTree`), as does ``seeds=[...]`` at construction. ``gym_envs`` gives the underlying gymnasium envs (``.unwrapped`` for
+    terminated. ``set_seed(s)`` seeds copy ``i`` with ``s + i`` at its next reset; :meth:`seed_copies` gives each
+    copy a seed of its own (independent streams, e.g. from :class:`~torchrl_demo.trainers.SeedTree`), as does
+    ``seeds=[...]`` at construction. ``gym_envs`` gives the underlying gymnasium envs (``.unwrapped`` for
     ``compute_reward`` and the MuJoCo model/data).
     """
 

@@ -42,7 +42,8 @@ def set_sim_state(env, state: np.ndarray, goal: np.ndarray) -> dict:
 
     Runs ``mj_forward`` so that derived quantities (site positions read by the observation) match
     the restored state. A state of the wrong length, a goal whose shape is not the env's
-    ``desired_goal`` shape, or non-finite entries raise ``ValueError`` before MuJoCo sees them. The env's time limit counter is not touched: callers that start an
+    ``desired_goal`` shape, or non-finite entries raise ``ValueError`` before MuJoCo sees them. The env's time limit
+    counter is not touched: callers that start an
     episode from this state reset it themselves.
     """
     u = _unwrapped(env)

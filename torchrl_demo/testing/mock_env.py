@@ -77,7 +77,8 @@ class PointGoalEnv(EnvBase):
         self._goal[mask] = torch.rand(k, self.dim, generator=self._gen) * 2 - 1
         self._t[mask] = 0
         false = torch.zeros(n, 1, dtype=torch.bool)
-        return TensorDict({**self._obs(), "done": false, "terminated": false.clone(), "truncated": false.clone()}, self.batch_size)
+        done = {"done": false, "terminated": false.clone(), "truncated": false.clone()}
+        return TensorDict({**self._obs(), **done}, self.batch_size)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         # a simulator's state carries no gradient: a policy run outside no_grad must not put the

@@ -1,7 +1,6 @@
 """The steps of the off-policy goal-conditioned loop, as separate functions with explicit state."""
 
 from torchrl_demo.trainers.seeds import EVAL_TASKS, ROLES, SELECTION_TASKS, SeedTree
-
 from torchrl_demo.trainers.steps import (
     DDPGOptimizers,
     evaluate,
@@ -12,10 +11,10 @@ from torchrl_demo.trainers.steps import (
     load_training_state,
     read_checkpoint,
     render_episode,
+    sample_batches,
     save_checkpoint,
     save_gif,
     save_training_state,
-    sample_batches,
     split_episodes,
     update,
     update_normalizers,
