@@ -186,12 +186,13 @@ def test_cli_rejects_bad_values_naming_the_flag(capsys, tmp_path):
 
 @pytest.mark.mujoco
 def test_main_validates_before_building_anything(tmp_path, monkeypatch):
+    import recipes.build
     import recipes.train as train
 
     def no_env(*args, **kwargs):
         raise AssertionError("an env was built")
 
-    monkeypatch.setattr(train, "make_fetch_env", no_env)
+    monkeypatch.setattr(recipes.build, "make_fetch_env", no_env)
     cfg = _with(Config(), train={"epochs": -3},
                 log={"out_dir": str(tmp_path / "runs"), "tracking_uri": f"sqlite:///{tmp_path}/mlflow.db"})
     with pytest.raises(ConfigError, match="--train.epochs -3: must be >= 1"):

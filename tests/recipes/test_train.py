@@ -623,7 +623,9 @@ def test_target_clipping_follows_the_task_reward_range(store, monkeypatch):
     class Success(SparseGoalReward):
         reward_range = (0.0, 1.0)
 
-    monkeypatch.setattr(train, "fetch_reward_fn", lambda task: Success())
+    import recipes.build
+
+    monkeypatch.setattr(recipes.build, "fetch_reward_fn", lambda task: Success())
     c = build(_with(custom_config(store), agent={"clip_target": True}))
     _shutdown(c)
     assert c.loss.target_range == pytest.approx((0.0, 1 / (1 - 0.9))) and isinstance(c.sampler.reward_fn, Success)
