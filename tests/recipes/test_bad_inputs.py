@@ -121,6 +121,8 @@ def test_a_bad_input_is_one_line_exit_2_and_nothing_left_running(inputs, case):
     assert names.format(d=d, run=run_id) in lines[-1] and says in lines[-1], lines[-1]
     assert "Traceback" not in out.stderr
     assert out.seconds < 60 and not out.left
+    # the dependencies' notices stay off a normal run's terminal (--log.verbose keeps them)
+    assert "AdroitHand" not in out.stderr and "[INFO]" not in out.stderr and "INFO mlflow" not in out.stderr
 
 
 def test_sigterm_during_training_shuts_the_workers_down(inputs):

@@ -10,6 +10,7 @@ import sys
 import mlflow
 import pytest
 
+from recipes.config import flatten
 from recipes.train import build, cli, main
 from torchrl_demo.trainers import find_training_state, load_training_state, read_checkpoint
 
@@ -165,3 +166,8 @@ def test_resume_restores_buffer_and_networks_and_refuses_other_options(store):
         main(cli([*flags, "--train.epochs", "2", "--agent.gamma", "0.5", *resume]))
     with pytest.raises(ValueError, match="larger than 1"):
         main(cli([*flags, *resume]))
+    # --log.resume alone: the options the run saved, with --train.epochs on top
+    alone = cli([*resume, "--log.out-dir", str(store / "runs"), "--log.tracking-uri", f"sqlite:///{store}/mlflow.db",
+                 "--train.epochs", "2"])
+    assert flatten(alone) == flatten(cli([*flags, "--train.epochs", "2", *resume]))
+    assert main(alone)["epochs"] == 1

@@ -495,11 +495,12 @@ def test_unreachable_tracking_server_does_not_stop_training_and_sync_uploads_it(
     run = client.get_run(out["mlflow_run_id"])
     assert run.info.status == "FINISHED" and run.data.params == {k: str(v) for k, v in flatten(cfg).items()}
     assert run.data.tags["method"] == "her-test" and run.data.tags["local_run_id"] == summary["run_id"]
-    assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/success_rate")] == [summary["env_steps"]]
+    # the starting policy's evaluation (step 0) and the epoch's
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/success_rate")] == [0, summary["env_steps"]]
     assert sorted(a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")) == [
         "checkpoints/best.pt", "checkpoints/checkpoint.pt"
     ]
-    assert [a.path for a in client.list_artifacts(run.info.run_id, "plots")] == ["plots/learning_curve.png"]
+    assert [a.path for a in client.list_artifacts(run.info.run_id, "config")] == ["config/config.json"]
 
 
 @mujoco
@@ -512,8 +513,8 @@ def test_tracking_store_failing_mid_run_does_not_stop_training(gate, tmp_path, m
 
     def log_metrics(self, metrics, step=None, **kwargs):
         calls.append(step)
-        if len(calls) == 2:
-            gate.down()  # the second epoch's metrics cannot be sent
+        if len(calls) == 3:
+            gate.down()  # the second epoch's metrics cannot be sent (the first call: the step-0 evaluation)
         return real_log(self, metrics, step, **kwargs)
 
     monkeypatch.setattr(Tracker, "log_metrics", log_metrics)
@@ -531,12 +532,12 @@ def test_tracking_store_failing_mid_run_does_not_stop_training(gate, tmp_path, m
     messages = _tracker_warnings(caught)
     assert len(messages) == 1 and "failed while logging metrics" in messages[0], messages
     local = (tmp_path / "ckpt" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()
-    assert len(local) == 2
+    assert len(local) == 3
     steps = [s for s, _ in _history(gate.uri, summary["run_id"], "train/epoch")]
     assert steps == [summary["env_steps"] // 2, summary["env_steps"]]
     client = mlflow.MlflowClient(gate.uri)
     assert client.get_run(summary["run_id"]).info.status == "FINISHED"
-    assert [a.path for a in client.list_artifacts(summary["run_id"], "plots")] == ["plots/learning_curve.png"]
+    assert [a.path for a in client.list_artifacts(summary["run_id"], "config")] == ["config/config.json"]
 
 
 @mujoco
@@ -544,6 +545,7 @@ def test_resumed_options_are_tags(gate, tmp_path):
     from recipes.train import main
 
     cfg = _recipe_config(tmp_path, gate.uri, epochs=1)
+    cfg.log = dataclasses.replace(cfg.log, keep_state=True)  # resumed below
     first = main(cfg)
     resumed = dataclasses.replace(
         cfg,
@@ -591,11 +593,11 @@ def test_mlflow_server_serves_the_run_with_video_and_curve(gate, tmp_path, monke
     metrics = {m["key"] for m in run["data"]["metrics"]}
     assert {"eval/success_rate", "loss/value", "time/steps_per_second"} <= metrics
     listed = {}
-    for folder in ("checkpoints", "videos", "plots"):
+    for folder in ("checkpoints", "videos", "config"):
         files = get(f"artifacts/list?run_id={summary['run_id']}&path={folder}").get("files", [])
         listed[folder] = sorted(f["path"] for f in files)
     assert listed == {
         "checkpoints": ["checkpoints/best.pt", "checkpoints/checkpoint.pt"],
         "videos": ["videos/epoch_0001.gif"],
-        "plots": ["plots/learning_curve.png"],
+        "config": ["config/config.json"],
     }

@@ -267,7 +267,7 @@ def on_env_device(policy, env: EnvBase):
     ``policy`` itself where both are on one device."""
     tensors = [*policy.parameters(), *policy.buffers()] if isinstance(policy, torch.nn.Module) else []
     device = tensors[0].device if tensors else None
-    env_device = env.device if env.device is not None else torch.device("cpu")
+    env_device = getattr(env, "device", None) or torch.device("cpu")
     if device is None or device == env_device:
         return policy
     out_keys = list(getattr(policy, "out_keys", ["action"]))
