@@ -3,31 +3,19 @@ critic-only weight decay. Hand-set Q values pin each one's maths."""
 
 import pytest
 import torch
-from tensordict import TensorDict
 from torch import nn
 
 from recipes.config import Config
 from recipes.train import build
+from tests.objectives.test_ddpg import make
 from torchrl_demo.modules import QEnsemble, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, q_filter, q_filtered_bc, value_bounds
 from torchrl_demo.trainers import DDPGOptimizers
 
 
 def batch(B=6, demo=None):
-    td = TensorDict(
-        {
-            "observation": torch.randn(B, 3),
-            "desired_goal": torch.randn(B, 2),
-            "action": torch.rand(B, 2) * 2 - 1,
-            "next": {
-                "observation": torch.randn(B, 3),
-                "desired_goal": torch.randn(B, 2),
-                "reward": -torch.ones(B, 1),
-                "terminated": torch.zeros(B, 1, dtype=torch.bool),
-            },
-        },
-        [B],
-    )
+    """test_ddpg's batch (obs 3, goal 2, action 2, reward -1), with a demo mask."""
+    _, td = make(B=B)
     if demo is not None:
         td["is_demo"] = demo
     return td
