@@ -25,7 +25,7 @@ from torchrl.envs import EnvBase
 import envs  # noqa: F401  (registers the stacking tasks FetchStack{N}[Step]-v0)
 from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, flag, flatten
 from torchrl_demo.data import HERSampler, PackedTensorStorage
-from torchrl_demo.data.demos import load_demo_set, make_demo_buffer
+from torchrl_demo.data.demos import check_demo_set_fits, load_demo_set, make_demo_buffer
 from torchrl_demo.envs import (
     STACK_TASKS,
     DemoStateReset,
@@ -112,9 +112,10 @@ def build(cfg: Config, segment: int = 0) -> Components:
     if cfg.demo.path is not None and cfg.demo.collect_missing and not Path(cfg.demo.path).exists():
         _collect_default_demos(cfg.env.task, cfg.demo.path)
     saved = read_resume_state(cfg)
+    demo_set = None
     if cfg.demo.path is not None:
         with input_error("demo.path", cfg.demo.path):
-            load_demo_set(cfg.demo.path, task=_demo_task(cfg))  # every file of the set, before anything exists
+            demo_set = load_demo_set(cfg.demo.path, task=_demo_task(cfg))  # every file of the set, before anything exists
     if cfg.agent.init_actor is not None:
         with input_error("agent.init_actor", cfg.agent.init_actor):
             read_checkpoint(cfg.agent.init_actor)
@@ -189,9 +190,10 @@ def build(cfg: Config, segment: int = 0) -> Components:
         generator=seeds.generator("replay", segment),
     )
     demos = demo_metadata = None
-    if cfg.demo.path is not None:
+    if demo_set is not None:
+        episodes, demo_metadata = demo_set
         with input_error("demo.path", cfg.demo.path):
-            episodes, demo_metadata = load_demo_set(cfg.demo.path, task=_demo_task(cfg), env=env)
+            check_demo_set_fits(cfg.demo.path, demo_metadata, env)
         demos = make_demo_buffer(
             episodes, sampler.reward_fn, batch_size=cfg.demo.batch_size, strategy=cfg.her.strategy, k=cfg.her.k,
             generator=seeds.generator("demo_replay", segment),

@@ -30,6 +30,7 @@ __all__ = [
     "SIM_STATE_KEYS",
     "save_demo_set",
     "load_demo_set",
+    "check_demo_set_fits",
     "make_demo_buffer",
     "sample_mixed",
     "IS_DEMO_KEY",
@@ -280,20 +281,27 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
         )
     _check_entries(episodes, data_dir, expected_shapes=metadata["keys"], with_sim_state=bool(metadata["has_sim_state"]))
     if env is not None:
-        spec = env.observation_spec_unbatched if hasattr(env, "observation_spec_unbatched") else env.observation_spec
-        act = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
-        for key in ("observation", "achieved_goal", "desired_goal"):
-            if list(spec[key].shape) != metadata["keys"][key]["shape"]:
-                raise DemoSetError(
-                    f"{data_dir}: entry '{key}' has per-step shape {metadata['keys'][key]['shape']}, the env "
-                    f"gives {list(spec[key].shape)}{_env_block_mismatch(metadata['task'], spec['observation'].shape)}."
-                )
-        if list(act.shape) != metadata["keys"]["action"]["shape"]:
-            raise DemoSetError(
-                f"{data_dir}: entry 'action' has per-step shape {metadata['keys']['action']['shape']}, the env "
-                f"takes {list(act.shape)}."
-            )
+        check_demo_set_fits(path, metadata, env)
     return episodes.clone(), metadata  # in memory: the files are never written through
+
+
+def check_demo_set_fits(path: str | Path, metadata: dict[str, Any], env) -> None:
+    """Raises :class:`DemoSetError` unless the per-step shapes of a demo set (its ``metadata``, as
+    :func:`load_demo_set` returns it) are the ones ``env`` gives and takes."""
+    data_dir = Path(path) / "episodes"
+    spec = env.observation_spec_unbatched if hasattr(env, "observation_spec_unbatched") else env.observation_spec
+    act = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
+    for key in ("observation", "achieved_goal", "desired_goal"):
+        if list(spec[key].shape) != metadata["keys"][key]["shape"]:
+            raise DemoSetError(
+                f"{data_dir}: entry '{key}' has per-step shape {metadata['keys'][key]['shape']}, the env "
+                f"gives {list(spec[key].shape)}{_env_block_mismatch(metadata['task'], spec['observation'].shape)}."
+            )
+    if list(act.shape) != metadata["keys"]["action"]["shape"]:
+        raise DemoSetError(
+            f"{data_dir}: entry 'action' has per-step shape {metadata['keys']['action']['shape']}, the env "
+            f"takes {list(act.shape)}."
+        )
 
 
 def make_demo_buffer(
