@@ -234,7 +234,7 @@ def input_error(key: str, value):
         yield
     except ConfigError:
         raise
-    except (ValueError, OSError, KeyError, TypeError) as err:
+    except (ValueError, OSError, KeyError) as err:  # not TypeError: a bug must stay a traceback
         message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
         message = "; ".join(line.strip() for line in message.splitlines() if line.strip())  # one line
         raise ConfigError(f"{flag(key)} {value}: {message}") from None
