@@ -193,7 +193,7 @@ def real_layout(task: str) -> dict:
 
     import envs  # noqa: F401  registers FetchStack{N}-v0
     from torchrl_demo.envs import make_fetch_env
-    from torchrl_demo.trainers.steps import split_episodes
+    from torchrl_demo.trainers.learning import split_episodes
 
     env = make_fetch_env(task, num_envs=N_ENVS, seed=0)
     T = int(env.max_episode_steps)

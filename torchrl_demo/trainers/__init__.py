@@ -1,24 +1,31 @@
-"""The steps of the off-policy goal-conditioned loop, as separate functions with explicit state."""
+"""The steps of the off-policy goal-conditioned loop (update, evaluate, checkpoint), as separate
+functions with explicit state, and the seed tree that gives every role of a run its own stream.
 
-from torchrl_demo.trainers.seeds import EVAL_TASKS, ROLES, SELECTION_TASKS, SeedTree
-from torchrl_demo.trainers.steps import (
-    DDPGOptimizers,
-    evaluate,
-    final_step_success,
+- :mod:`~torchrl_demo.trainers.learning`: normaliser updates and the DDPG gradient steps;
+- :mod:`~torchrl_demo.trainers.evaluation`: deterministic evaluation episodes and GIFs;
+- :mod:`~torchrl_demo.trainers.checkpoint`: checkpoints and the resumable training state;
+- :mod:`~torchrl_demo.trainers.seeds`: :class:`SeedTree`.
+"""
+
+from torchrl_demo.trainers.checkpoint import (
     find_training_state,
     load_actor,
     load_checkpoint,
     load_training_state,
     read_checkpoint,
-    render_episode,
-    sample_batches,
     save_checkpoint,
-    save_gif,
     save_training_state,
+)
+from torchrl_demo.trainers.evaluation import evaluate, render_episode, save_gif
+from torchrl_demo.trainers.learning import (
+    DDPGOptimizers,
+    final_step_success,
+    sample_batches,
     split_episodes,
     update,
     update_normalizers,
 )
+from torchrl_demo.trainers.seeds import EVAL_TASKS, ROLES, SELECTION_TASKS, SeedTree
 
 __all__ = [
     "EVAL_TASKS",

@@ -1,20 +1,17 @@
-"""Loop steps for DDPG+HER: collect -> write -> normalise -> update -> evaluate -> checkpoint.
+"""The learning steps of DDPG+HER: split collector batches into episodes, update the normalisers
+from relabelled samples, draw the training batches and take the gradient steps.
 
-Each function takes the state it touches explicitly, so that collection, learning and
-evaluation can later run in different processes without rewriting the algorithm.
+Each function takes the state it touches explicitly, so that collection and learning can later run
+in different processes without rewriting the algorithm.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
-from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_demo.data.her import HERSampler
 from torchrl_demo.modules.networks import GoalActor
@@ -22,17 +19,7 @@ from torchrl_demo.objectives.ddpg import GoalDDPGLoss
 
 __all__ = [
     "DDPGOptimizers",
-    "evaluate",
     "final_step_success",
-    "find_training_state",
-    "load_actor",
-    "load_checkpoint",
-    "load_training_state",
-    "read_checkpoint",
-    "render_episode",
-    "save_checkpoint",
-    "save_gif",
-    "save_training_state",
     "sample_batches",
     "split_episodes",
     "update",
@@ -221,195 +208,3 @@ def sample_batches(
         mixed = sample_mixed(buffer, demo_buffer, num_batches * batch_size, num_batches * demo_batch_size, keys=keys)
     agent, demo = mixed[: num_batches * batch_size], mixed[num_batches * batch_size :]
     return torch.cat([agent.reshape(num_batches, batch_size), demo.reshape(num_batches, demo_batch_size)], dim=1)
-
-
-@torch.no_grad()
-def evaluate(
-    env: EnvBase, policy, num_episodes: int, max_steps: int, reward_fn=None
-) -> dict[str, float | int | list[float]]:
-    """Deterministic episodes on ``env`` (batched: ``env.batch_size`` copies per round).
-
-    Success is ``is_success`` at the final step, as baselines' ``test/success_rate``;
-    ``outcomes`` lists it per episode (copy-major within each round), for paired comparisons.
-    With a stacking ``reward_fn`` (one with ``within``, :class:`~torchrl_demo.envs.rewards.StackReward`)
-    the result also has ``blocks_at_goal``: the mean number of blocks at their goals at the final
-    step, the partial progress that a success rate of 0 hides (e.g. Stack4 early in training).
-    """
-    policy = on_env_device(policy, env)
-    n_par = int(env.batch_size.numel()) if env.batch_size else 1
-    rounds = -(-num_episodes // n_par)
-    within = getattr(reward_fn, "within", None)
-    success, returns, placed = [], [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(rounds):
-            td = env.rollout(max_steps, policy, break_when_any_done=False)
-            # float64: 9 successes of 10 must compare equal to 0.9 (float32 gives 0.89999998)
-            success.append(td.get(("next", "is_success"))[..., -1].reshape(-1).double())
-            returns.append(td.get(("next", "reward")).reshape(*td.shape, -1).sum((-1, -2)).reshape(-1).double())
-            if within is not None:
-                final = td.get("next")[..., -1]
-                placed.append(within(final.get("achieved_goal"), final.get("desired_goal")).sum(-1).reshape(-1).double())
-    success_t = torch.cat(success)[:num_episodes]
-    out = {
-        "success_rate": float(success_t.mean()),
-        "return": float(torch.cat(returns)[:num_episodes].mean()),
-        "episodes": int(success_t.numel()),
-        "outcomes": success_t.tolist(),
-    }
-    if within is not None:
-        out["blocks_at_goal"] = float(torch.cat(placed)[:num_episodes].mean())
-    return out
-
-
-def on_env_device(policy, env: EnvBase):
-    """``policy`` as a callable that gets ``env``'s outputs on its own device and gives its outputs back on
-    ``env``'s (TorchRL's ``rollout`` moves nothing: a learner's policy on a GPU meets CPU env outputs);
-    ``policy`` itself where both are on one device."""
-    tensors = [*policy.parameters(), *policy.buffers()] if isinstance(policy, torch.nn.Module) else []
-    device = tensors[0].device if tensors else None
-    env_device = getattr(env, "device", None) or torch.device("cpu")
-    if device is None or device == env_device:
-        return policy
-    out_keys = list(getattr(policy, "out_keys", ["action"]))
-
-    def act(td):
-        out = policy(td.to(device, non_blocking=True))
-        return td.update(out.select(*out_keys).to(env_device))
-
-    return act
-
-
-@torch.no_grad()
-def render_episode(env, policy, max_steps: int) -> list:
-    """RGB frames of one deterministic episode of the first copy of a :class:`FetchEnv` built with
-    ``render_mode="rgb_array"`` (``max_steps + 1`` frames)."""
-    from torchrl.envs.utils import step_mdp
-
-    policy = on_env_device(policy, env)
-    td = env.reset()
-    frames = [env.gym_envs[0].render()]
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(max_steps):
-            td = env.step(policy(td))
-            frames.append(env.gym_envs[0].render())
-            td = step_mdp(td)
-    return frames
-
-
-def save_gif(frames: list, path: str | Path, fps: int = 25) -> Path:
-    import imageio.v2 as imageio
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, frames, duration=1000 / fps)  # imageio's pillow GIF writer takes milliseconds
-    return path
-
-
-def save_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, extra: dict[str, Any]) -> Path:
-    """Saves networks (with normalisers and targets), optimisers and ``extra`` (epoch, config...)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"loss": loss.state_dict(), "optim": optim.state_dict(), "extra": extra}, tmp)
-    tmp.replace(path)  # atomic: a killed run never leaves a half-written checkpoint
-    return path
-
-
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The ``{"loss", "optim", "extra"}`` dict of a checkpoint, loaded with ``weights_only=True``
-    (it cannot run code); clear errors for a missing, unreadable or foreign file."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no checkpoint at {path}.")
-    try:
-        # weights_only: a checkpoint holds tensors, numbers, strings and containers only; it cannot run code
-        state = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as err:  # corrupt, truncated, or holding objects weights_only refuses
-        raise ValueError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err}).") from None
-    for key in ("loss", "optim", "extra"):
-        if not isinstance(state, dict) or key not in state:
-            raise ValueError(f"{path} has no {key!r} entry; not a torchrl-demo checkpoint.")
-    return state
-
-
-def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers | None = None) -> dict[str, Any]:
-    state = read_checkpoint(path)
-    try:
-        loss.load_state_dict(state["loss"])
-        if optim is not None:
-            optim.load_state_dict(state["optim"])
-    except (RuntimeError, ValueError, KeyError) as err:
-        raise ValueError(f"load_checkpoint: {path} does not match these networks/optimisers: {err}") from None
-    return state["extra"]
-
-
-def load_actor(path: str | Path, *, loss: GoalDDPGLoss) -> dict[str, Any]:
-    """Initialises the actor (weights, normalisers) and its target from the actor of the
-    checkpoint at ``path`` (e.g. a ``bc`` run's ``best.pt``); the critic is left as it is.
-    Returns the checkpoint's ``extra``."""
-    state = read_checkpoint(path)
-    weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
-    if not weights:
-        raise ValueError(f"load_actor: {path} holds no actor weights (no 'actor.*' entries under 'loss').")
-    try:
-        loss.actor.load_state_dict(weights)
-    except RuntimeError as err:
-        raise ValueError(f"load_actor: the actor in {path} does not match this actor (hidden sizes, task?): {err}") from None
-    loss.target_actor.net.load_state_dict(loss.actor.net.state_dict())
-    return state["extra"]
-
-
-def save_training_state(
-    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer | None,
-    extra: dict[str, Any],
-) -> Path:
-    """Everything needed to resume: checkpoint (networks, optimisers, ``extra``, torch RNG) and the
-    replay buffer (storage, HER layout, writer cursor; None for offline runs, which have none), in
-    ``directory/state``.
-
-    Written to ``state.tmp`` first and swapped in by renames, so a run killed at any point leaves
-    either the previous or the new state complete (:func:`load_training_state` falls back to
-    ``state.old`` if it was killed between the two renames).
-    """
-    import shutil
-
-    directory = Path(directory)
-    tmp, cur, old = directory / "state.tmp", directory / "state", directory / "state.old"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    if buffer is not None:
-        buffer.dumps(tmp / "buffer")
-    save_checkpoint(tmp / "checkpoint.pt", loss=loss, optim=optim, extra={**extra, "torch_rng": torch.get_rng_state()})
-    shutil.rmtree(old, ignore_errors=True)
-    if cur.exists():
-        cur.rename(old)
-    tmp.rename(cur)
-    shutil.rmtree(old, ignore_errors=True)
-    return cur
-
-
-def find_training_state(directory: str | Path, *, with_buffer: bool = True) -> Path:
-    """The state directory :func:`load_training_state` restores from: ``directory/state``, or
-    ``state.old`` if the run was killed between the two renames of :func:`save_training_state`.
-    Its ``checkpoint.pt`` tells the epoch before anything is built (``read_checkpoint``)."""
-    directory = Path(directory)
-    for name in ("state", "state.old"):
-        state = directory / name
-        if (state / "checkpoint.pt").exists() and (not with_buffer or (state / "buffer").exists()):
-            return state
-    raise FileNotFoundError(
-        f"no resumable state in {directory} (expected {directory / 'state'} with "
-        "checkpoint.pt and buffer/, written by save_training_state)."
-    )
-
-
-def load_training_state(
-    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer | None
-) -> dict[str, Any]:
-    """Restores what :func:`save_training_state` wrote; returns its ``extra``."""
-    state = find_training_state(directory, with_buffer=buffer is not None)
-    extra = load_checkpoint(state / "checkpoint.pt", loss=loss, optim=optim)
-    if buffer is not None:
-        buffer.loads(state / "buffer")
-    torch.set_rng_state(extra.pop("torch_rng"))
-    return extra

@@ -1,0 +1,94 @@
+"""Evaluation of a policy: deterministic episodes with their success rate, and the frames of one
+episode written as a GIF."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+__all__ = ["evaluate", "on_env_device", "render_episode", "save_gif"]
+
+
+@torch.no_grad()
+def evaluate(
+    env: EnvBase, policy, num_episodes: int, max_steps: int, reward_fn=None
+) -> dict[str, float | int | list[float]]:
+    """Deterministic episodes on ``env`` (batched: ``env.batch_size`` copies per round).
+
+    Success is ``is_success`` at the final step, as baselines' ``test/success_rate``;
+    ``outcomes`` lists it per episode (copy-major within each round), for paired comparisons.
+    With a stacking ``reward_fn`` (one with ``within``, :class:`~torchrl_demo.envs.rewards.StackReward`)
+    the result also has ``blocks_at_goal``: the mean number of blocks at their goals at the final
+    step, the partial progress that a success rate of 0 hides (e.g. Stack4 early in training).
+    """
+    policy = on_env_device(policy, env)
+    n_par = int(env.batch_size.numel()) if env.batch_size else 1
+    rounds = -(-num_episodes // n_par)
+    within = getattr(reward_fn, "within", None)
+    success, returns, placed = [], [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(rounds):
+            td = env.rollout(max_steps, policy, break_when_any_done=False)
+            # float64: 9 successes of 10 must compare equal to 0.9 (float32 gives 0.89999998)
+            success.append(td.get(("next", "is_success"))[..., -1].reshape(-1).double())
+            returns.append(td.get(("next", "reward")).reshape(*td.shape, -1).sum((-1, -2)).reshape(-1).double())
+            if within is not None:
+                final = td.get("next")[..., -1]
+                placed.append(within(final.get("achieved_goal"), final.get("desired_goal")).sum(-1).reshape(-1).double())
+    success_t = torch.cat(success)[:num_episodes]
+    out = {
+        "success_rate": float(success_t.mean()),
+        "return": float(torch.cat(returns)[:num_episodes].mean()),
+        "episodes": int(success_t.numel()),
+        "outcomes": success_t.tolist(),
+    }
+    if within is not None:
+        out["blocks_at_goal"] = float(torch.cat(placed)[:num_episodes].mean())
+    return out
+
+
+def on_env_device(policy, env: EnvBase):
+    """``policy`` as a callable that gets ``env``'s outputs on its own device and gives its outputs back on
+    ``env``'s (TorchRL's ``rollout`` moves nothing: a learner's policy on a GPU meets CPU env outputs);
+    ``policy`` itself where both are on one device."""
+    tensors = [*policy.parameters(), *policy.buffers()] if isinstance(policy, torch.nn.Module) else []
+    device = tensors[0].device if tensors else None
+    env_device = getattr(env, "device", None) or torch.device("cpu")
+    if device is None or device == env_device:
+        return policy
+    out_keys = list(getattr(policy, "out_keys", ["action"]))
+
+    def act(td):
+        out = policy(td.to(device, non_blocking=True))
+        return td.update(out.select(*out_keys).to(env_device))
+
+    return act
+
+
+@torch.no_grad()
+def render_episode(env, policy, max_steps: int) -> list:
+    """RGB frames of one deterministic episode of the first copy of a :class:`FetchEnv` built with
+    ``render_mode="rgb_array"`` (``max_steps + 1`` frames)."""
+    from torchrl.envs.utils import step_mdp
+
+    policy = on_env_device(policy, env)
+    td = env.reset()
+    frames = [env.gym_envs[0].render()]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(max_steps):
+            td = env.step(policy(td))
+            frames.append(env.gym_envs[0].render())
+            td = step_mdp(td)
+    return frames
+
+
+def save_gif(frames: list, path: str | Path, fps: int = 25) -> Path:
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, frames, duration=1000 / fps)  # imageio's pillow GIF writer takes milliseconds
+    return path
