@@ -303,7 +303,7 @@ def child(layout_file: str, kind: str, size: int) -> None:
     rb = make_buffer(kind, size, batch=256)
     fill(rb, layout, size, torch.Generator().manual_seed(0))
     rb.sample()  # the sampler's layout of every row is built here
-    sampler_bytes = sum(t.numel() * t.element_size() for t in (rb.sampler._to_end, rb.sampler._from_start))
+    sampler_bytes = sum(t.numel() * t.element_size() for t in (rb.sampler._index.to_end, rb.sampler._index.from_start))
     print(json.dumps({
         "storage_bytes": storage_bytes(rb.storage), "sampler_bytes": sampler_bytes, "rows": len(rb.storage),
         "rss_before_kib": before, "rss_after_kib": rss_kib(),

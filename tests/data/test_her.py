@@ -244,8 +244,8 @@ def test_state_dict_and_dumps_loads_round_trip(tmp_path):
 
     fresh = HERSampler(SparseGoalReward(0.05))
     fresh.load_state_dict(state)
-    assert torch.equal(fresh._to_end, sampler._to_end)
-    assert [p.tolist() for p in fresh._pending] == [p.tolist() for p in sampler._pending]
+    assert torch.equal(fresh._index.to_end, sampler._index.to_end)
+    assert [p.tolist() for p in fresh._index.pending] == [p.tolist() for p in sampler._index.pending]
 
     rb.dumps(tmp_path / "rb")
     rb2, _ = make_rb(capacity=64, batch_size=512)

@@ -71,7 +71,7 @@ def test_every_tensor_the_sampler_creates_follows_the_storage_device(storage_cls
     device = rb.storage._storage.device
     assert created_off_device(rec.calls, device) == []
     sampler = rb._sampler
-    assert sampler._to_end.device == device and sampler._from_start.device == device
+    assert sampler._index.to_end.device == device and sampler._index.from_start.device == device
     assert batch["her_relabelled"].device == device
 
 
@@ -103,7 +103,7 @@ def test_cuda_storage(storage_cls):
             batch = rb.sample()
             assert batch.device.type == "cuda" and batch["her_relabelled"].device.type == "cuda"
             check_future(batch.cpu(), lengths)
-        assert rb._sampler._to_end.device.type == "cuda"
+        assert rb._sampler._index.to_end.device.type == "cuda"
         row = torch.arange(3, device="cuda")
         rb.storage.set(row, rb.storage.get(row), set_cursor=False)  # unseen write: rebuilt on the GPU
         check_future(rb.sample().cpu(), lengths)

@@ -15,6 +15,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 
 from tests.data.test_her import GOAL, check_future, episode_length_of, episodes, make_rb
 from torchrl_demo.data import HERSampler, PackedTensorStorage
+from torchrl_demo.data.her import _EpisodeIndex
 from torchrl_demo.envs import SparseGoalReward
 
 
@@ -194,12 +195,12 @@ def test_rebuilt_layout_equals_the_incremental_one():
             rb.extend(episodes(lengths, first_id=next_id))
             next_id += len(lengths)
             rb.sample()
-            incremental = sampler._to_end.clone(), sampler._from_start.clone()
+            incremental = sampler._index.to_end.clone(), sampler._index.from_start.clone()
             row = torch.arange(1)
             rb.storage.set(row, rb.storage.get(row), set_cursor=False)  # an unseen (identical) write
             rb.sample()  # rebuilds the layout from the stored rows
-            assert torch.equal(sampler._to_end, incremental[0]), capacity
-            assert torch.equal(sampler._from_start, incremental[1]), capacity
+            assert torch.equal(sampler._index.to_end, incremental[0]), capacity
+            assert torch.equal(sampler._index.from_start, incremental[1]), capacity
 
 
 def test_state_without_the_watermark_still_loads():
@@ -249,8 +250,8 @@ def test_the_buffers_own_writes_never_rebuild(monkeypatch, tmp_path, buffer_cls,
     # the watermark must account for every write of the buffer itself (extend, add, empty
     # writes), or each sample after a write would pay a pass over the storage
     rebuilds = []
-    real = HERSampler._rebuild
-    monkeypatch.setattr(HERSampler, "_rebuild", lambda self, s: (rebuilds.append(len(s)), real(self, s)))
+    real = _EpisodeIndex.rebuild
+    monkeypatch.setattr(_EpisodeIndex, "rebuild", lambda self, s: (rebuilds.append(len(s)), real(self, s)))
     make = {"lazy": lambda: LazyTensorStorage(50), "memmap": lambda: LazyMemmapStorage(50, scratch_dir=tmp_path),
             "packed": lambda: PackedTensorStorage(50)}[storage]
     rb = buffer_cls(storage=make(), sampler=HERSampler(SparseGoalReward(0.05)), batch_size=64)

@@ -212,225 +212,27 @@ class HERSampler(Sampler):
         self.traj_key = traj_key
         self.relabelled_key = relabelled_key
         self._local = threading.local()
-        self._empty()
-        self._revision = 0  # a new sampler expects a new storage: only the writes it is told of
+        self._index = _EpisodeIndex(
+            done_key=done_key, traj_key=traj_key, achieved_goal_key=achieved_goal_key,
+            next_achieved_goal_key=self.next_achieved_goal_key,
+        )
 
-    # ------------------------------------------------------------------ bookkeeping of writes
+    # ------------------------------------------------------------------ writes (kept by _EpisodeIndex)
     def _empty(self):
-        self._to_end: torch.Tensor | None = None  # [capacity] int64, rows to the episode's end
-        self._from_start: torch.Tensor | None = None  # [capacity] int64, rows from its start
-        self._pending: list = []  # write indices (tensors, or ints from add) not yet read, in order
-        # Write watermark: the layout matches the storage as it was at mutation count `_revision`
-        # with length `_len`, plus the pending writes. None: unknown, rebuild at the next sample.
-        self._revision: int | None = None
-        self._len = 0
-        self._storage_ref = None
+        self._index.empty()
 
     def add(self, index: int) -> None:
-        self._pending.append(index)
+        self._index.add(index)
 
     def extend(self, index: torch.Tensor) -> None:
-        if not isinstance(index, torch.Tensor):
-            index = torch.as_tensor(index)
-        if index.ndim != 1:
-            raise ValueError(
-                "HERSampler only supports 1-dimensional storages of flat transitions; got write "
-                f"indices of shape {tuple(index.shape)}. Flatten episodes before writing: "
-                "rb.extend(td.reshape(-1))."
-            )
-        self._pending.append(index.long().clone())
-
-    def _unseen_writes(self, storage: Storage) -> bool:
-        """Whether the storage changed in ways the reported writes do not account for."""
-        if self._revision is None:
-            return True
-        if self._storage_ref is not None and self._storage_ref() is not storage:
-            return True
-        revision = getattr(storage, "_mutation_revision", None)  # one bump per storage write
-        if revision is not None and int(revision) != self._revision + len(self._pending):
-            return True
-        written = sum(_numel(p) for p in self._pending)
-        if len(storage) != min(storage.max_size, self._len + written):
-            return True
-        last = next((p for p in reversed(self._pending) if _numel(p)), None)
-        cursor = getattr(storage, "_last_cursor_index", None)  # last row of the last storage write
-        if last is not None and cursor is not None and int(cursor) != _last(last):
-            return True
-        return False
-
-    def _update_layout(self, storage: Storage) -> None:
-        unseen = self._unseen_writes(storage)
-        if not unseen and not self._pending:
-            return
-        try:
-            if unseen:
-                self._rebuild(storage)
-            else:
-                self._apply_pending(storage)
-        except Exception:
-            # the stored rows are not a valid layout: check them again at the next sample
-            self._revision, self._pending = None, []
-            raise
-        self._pending = []
-        revision = getattr(storage, "_mutation_revision", None)
-        self._revision = 0 if revision is None else int(revision)
-        self._len = len(storage)
-        self._storage_ref = weakref.ref(storage)
-
-    def _layout_on(self, capacity: int, device: torch.device) -> None:
-        if self._to_end is None or self._to_end.numel() != capacity:
-            self._to_end = torch.zeros(capacity, dtype=torch.long, device=device)
-            self._from_start = torch.zeros(capacity, dtype=torch.long, device=device)
-        elif self._to_end.device != device:  # e.g. a state loaded on the CPU for a CUDA storage
-            self._to_end, self._from_start = self._to_end.to(device), self._from_start.to(device)
-
-    def _apply_pending(self, storage: Storage) -> None:
-        inner = _flat_rows(storage)
-        capacity = storage.max_size
-        device = inner.get(self.done_key).device
-        self._layout_on(capacity, device)
-        pending = [_as_index(p, device) for p in self._pending]
-        # Round-robin writes: the last `capacity` written rows are exactly the storage content, so
-        # rows written before them were overwritten. Drop them (a chunk keeps its surviving tail,
-        # which still ends its episode).
-        excess = sum(p.numel() for p in pending) - capacity
-        while excess > 0:
-            head = pending[0]
-            if head.numel() <= excess:
-                excess -= head.numel()
-                pending.pop(0)
-            else:
-                pending[0] = head[excess:]
-                excess = 0
-        for idx in pending:
-            n = idx.numel()
-            if n == 0:
-                continue
-            if n > 1 and not bool(((idx[1:] - idx[:-1]) % capacity == 1).all()):
-                raise ValueError(
-                    "HERSampler: a write went to non-consecutive storage indices "
-                    f"({idx[:8].tolist()}...). It needs the default round-robin writer, which keeps "
-                    "each episode in consecutive slots."
-                )
-            first, last = int(idx[0]), int(idx[-1])
-            contiguous = first + n <= capacity and last == first + n - 1
-            rows = slice(first, first + n) if contiguous else idx  # a slice reads and writes faster
-
-            def not_ended(n=n, first=first, last=last):
-                return (
-                    f"HERSampler: the write of {n} transitions at storage indices {first}..{last} "
-                    f"does not end an episode ({self.done_key!r} is False on its last row). "
-                    f"{_HOW_TO_WRITE} Collector(..., replay_buffer=rb) in its default "
-                    '"rollout" write mode cuts episodes wherever frames_per_batch ends: pass '
-                    'replay_write_mode="trajectory".'
-                )
-
-            to_end, from_start = self._episode_layout(inner, rows, n, lambda i, idx=idx: int(idx[i]), not_ended)
-            # An old episode whose first rows were just overwritten keeps its tail: its future
-            # goals are intact, and its start moves to the first surviving row.
-            after = (last + 1) % capacity
-            if int(self._from_start[after]) > 0 and n < capacity:
-                tail = int(self._to_end[after]) + 1
-                surviving = (after + torch.arange(tail, device=device)) % capacity
-                self._from_start[surviving] = torch.arange(tail, device=device)
-            self._to_end[rows] = to_end
-            self._from_start[rows] = from_start
-
-    def _rebuild(self, storage: Storage) -> None:
-        """The layout of every stored row, read from the storage (after writes not seen)."""
-        n, capacity = len(storage), storage.max_size
-        if n == 0:
-            self._to_end = self._from_start = None
-            return
-        inner = _flat_rows(storage)
-        device = inner.get(self.done_key).device
-        self._to_end = self._from_start = None
-        self._layout_on(capacity, device)
-        if n < capacity:  # round-robin fills rows 0..n-1 in order before wrapping
-            rows, newest = slice(0, n), n - 1
-            at = lambda i: i  # noqa: E731
-        else:  # full: a ring, oldest row right after the newest one
-            newest = getattr(storage, "_last_cursor_index", None)
-            if newest is None:  # unknown (e.g. after loads): any episode end will do as the seam
-                done = _read(inner, self.done_key, slice(0, capacity)).reshape(capacity, -1).any(-1)
-                ends = done.nonzero()
-                if ends.numel() == 0:
-                    raise ValueError(
-                        f"HERSampler: no stored row ends an episode ({self.done_key!r} is False on all "
-                        f"{capacity} rows). {_HOW_TO_WRITE}"
-                    )
-                newest = int(ends[-1])
-            newest = int(newest)
-            rows = (newest + 1 + torch.arange(capacity, device=device)) % capacity
-            at = lambda i: (newest + 1 + i) % capacity  # noqa: E731
-
-        def not_ended():
-            return (
-                f"HERSampler: storage row {newest} (the newest stored row) does not end an episode "
-                f"({self.done_key!r} is False): rows written to the storage without this sampler's "
-                f"extend must hold whole episodes too. {_HOW_TO_WRITE}"
-            )
-
-        to_end, from_start = self._episode_layout(inner, rows, n, at, not_ended)
-        self._to_end[rows] = to_end
-        self._from_start[rows] = from_start
-
-    def _episode_layout(self, source: TensorDictBase, rows, n: int, at: Callable[[int], int], not_ended,
-                        label: str = "storage rows") -> tuple[torch.Tensor, torch.Tensor]:
-        """Checks ``n`` rows, consecutive in write order, and returns their episode bounds.
-
-        The last row must end an episode; inside an episode (``done`` False on row ``i``) the trajectory
-        id must not change and ``ag(s_{t+1})`` of row ``i`` must be ``ag(s_t)`` of row ``i + 1``.
-        ``at(i)`` is the storage index of the ``i``-th row, for messages.
-        """
-        done = _read(source, self.done_key, rows).reshape(n, -1).any(-1)
-        if not bool(done[-1]):
-            raise ValueError(not_ended())
-        if n > 1:
-            inside = ~done[:-1]  # row i and row i + 1 belong to one episode
-            traj = _read_optional(source, self.traj_key, rows)
-            if traj is not None:
-                traj = traj.reshape(n, -1)
-                bad = inside & (traj[1:] != traj[:-1]).any(-1)
-                if bool(bad.any()):
-                    i = int(bad.nonzero()[0])
-                    raise ValueError(
-                        f"HERSampler: {self.traj_key!r} changes from {traj[i].tolist()[0]} to "
-                        f"{traj[i + 1].tolist()[0]} between {label} {at(i)} and {at(i + 1)} without a done "
-                        f"flag: an episode was cut short inside the write.{self._padding_hint(source, rows)} "
-                        f"{_HOW_TO_WRITE}"
-                    )
-            ag = _read_optional(source, self.achieved_goal_key, rows)
-            if ag is not None:
-                ag_next = _read(source, self.next_achieved_goal_key, rows)
-                bad = inside & (ag_next[:-1] != ag[1:]).reshape(n - 1, -1).any(-1)
-                if bool(bad.any()):
-                    i = int(bad.nonzero()[0])
-                    raise ValueError(
-                        f"HERSampler: the episode changes between {label} {at(i)} and {at(i + 1)} without a "
-                        f"done flag ({self.next_achieved_goal_key!r} of row {at(i)} is not "
-                        f"{self.achieved_goal_key!r} of row {at(i + 1)}): an episode cut short inside a write "
-                        f"(variable-length episodes of a batched env, flattened) or padding would give its "
-                        f"rows goals from another episode.{self._padding_hint(source, rows)} {_HOW_TO_WRITE}"
-                    )
-        return episode_bounds(done)
-
-    @staticmethod
-    def _padding_hint(source: TensorDictBase, rows) -> str:
-        mask = _read_optional(source, _MASK_KEY, rows)
-        if mask is None or bool(mask.all()):
-            return ""
-        return (
-            f" The rows hold padding ({_MASK_KEY!r} is False): Collector(trajs_per_batch=k) pads "
-            'trajectories by default (traj_format="padded"); write batch[batch["collector", "mask"]] or '
-            'use traj_format="cat".'
-        )
+        self._index.extend(index)
 
     # ------------------------------------------------------------------ sampling
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
-        self._update_layout(storage)
+        self._index.update(storage)
+        to_end, from_start = self._index.to_end, self._index.from_start
         n = len(storage)
-        if n == 0 or self._to_end is None:
+        if n == 0 or to_end is None:
             raise RuntimeError("HERSampler: cannot sample from an empty storage.")
         if getattr(self._local, "pending", None) is not None:
             self._local.pending = None
@@ -440,8 +242,8 @@ class HERSampler(Sampler):
                 "ReplayBufferEnsemble does not). Sample each HER buffer with its own "
                 "(TensorDict)ReplayBuffer and concatenate the batches."
             )
-        index = _randint(n, batch_size, self._rng, self._to_end.device)
-        relabel, goal_index = self._goal_rows(index, self._to_end, self._from_start, storage.max_size)
+        index = _randint(n, batch_size, self._rng, to_end.device)
+        relabel, goal_index = self._goal_rows(index, to_end, from_start, storage.max_size)
         self._local.pending = (relabel, _read(storage, self.next_achieved_goal_key, goal_index))
         return index, {}
 
@@ -503,7 +305,7 @@ class HERSampler(Sampler):
         def not_ended():
             return f"sample_episodes: the last row does not end an episode ({self.done_key!r} is False). {_HOW_TO_WRITE}"
 
-        to_end, from_start = self._episode_layout(episodes, slice(0, n), n, lambda i: i, not_ended, label="rows")
+        to_end, from_start = self._index.episode_layout(episodes, slice(0, n), n, lambda i: i, not_ended, label="rows")
         index = _randint(n, batch_size, self._rng, to_end.device)
         relabel, goal_index = self._goal_rows(index, to_end, from_start, n)
         goals = episodes.get(self.next_achieved_goal_key)[goal_index]
@@ -511,15 +313,7 @@ class HERSampler(Sampler):
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "strategy": self.strategy,
-            "k": self.k,
-            "to_end": self._to_end,
-            "from_start": self._from_start,
-            "pending": [_as_index(p, None).clone() for p in self._pending],
-            "revision": self._revision,
-            "len": self._len,
-        }
+        return {"strategy": self.strategy, "k": self.k, **self._index.state_dict()}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         if state_dict["strategy"] != self.strategy or float(state_dict["k"]) != self.k:
@@ -527,13 +321,7 @@ class HERSampler(Sampler):
                 f"HERSampler.load_state_dict: state was saved with strategy={state_dict['strategy']!r}, "
                 f"k={state_dict['k']}, this sampler has strategy={self.strategy!r}, k={self.k}."
             )
-        self._to_end = None if state_dict["to_end"] is None else state_dict["to_end"].clone()
-        self._from_start = None if state_dict["from_start"] is None else state_dict["from_start"].clone()
-        self._pending = [torch.as_tensor(p).long() for p in state_dict["pending"]]
-        # States saved before the watermark existed have none: the layout is rebuilt from storage.
-        self._revision = state_dict.get("revision")
-        self._len = int(state_dict.get("len", 0))
-        self._storage_ref = None
+        self._index.load_state_dict(state_dict)
 
     def dumps(self, path):
         path = Path(path)
@@ -572,7 +360,6 @@ class HERSampler(Sampler):
     def __getstate__(self):
         state = super().__getstate__()
         state.pop("_local", None)
-        state["_storage_ref"] = None
         return state
 
     def __setstate__(self, state):
@@ -581,6 +368,262 @@ class HERSampler(Sampler):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(strategy={self.strategy!r}, k={self.k}, reward_fn={self.reward_fn!r})"
+
+
+class _EpisodeIndex:
+    """Which rows of a storage hold complete episodes, and where each row's episode ends and starts.
+
+    The write bookkeeping of :class:`HERSampler`: the writes reported by the buffer wait in
+    ``pending`` until the next :meth:`update`, which checks their rows (:meth:`episode_layout`) and
+    sets ``to_end`` / ``from_start`` for them. A watermark (the storage's mutation count
+    ``revision`` and its length ``length`` at the last update, plus the pending writes) reveals
+    writes it was not told of; after such writes :meth:`update` rebuilds the layout from the
+    stored rows.
+    """
+
+    def __init__(self, *, done_key: NestedKey, traj_key: NestedKey | None, achieved_goal_key: NestedKey,
+                 next_achieved_goal_key: NestedKey):
+        self.done_key = done_key
+        self.traj_key = traj_key
+        self.achieved_goal_key = achieved_goal_key
+        self.next_achieved_goal_key = next_achieved_goal_key
+        self.empty()
+        self.revision = 0  # a new sampler expects a new storage: only the writes it is told of
+
+    def empty(self) -> None:
+        self.to_end: torch.Tensor | None = None  # [capacity] int64, rows to the episode's end
+        self.from_start: torch.Tensor | None = None  # [capacity] int64, rows from its start
+        self.pending: list = []  # write indices (tensors, or ints from add) not yet read, in order
+        # Write watermark: the layout matches the storage as it was at mutation count `revision`
+        # with length `length`, plus the pending writes. None: unknown, rebuild at the next update.
+        self.revision: int | None = None
+        self.length = 0
+        self.storage_ref = None
+
+    def add(self, index: int) -> None:
+        self.pending.append(index)
+
+    def extend(self, index: torch.Tensor) -> None:
+        if not isinstance(index, torch.Tensor):
+            index = torch.as_tensor(index)
+        if index.ndim != 1:
+            raise ValueError(
+                "HERSampler only supports 1-dimensional storages of flat transitions; got write "
+                f"indices of shape {tuple(index.shape)}. Flatten episodes before writing: "
+                "rb.extend(td.reshape(-1))."
+            )
+        self.pending.append(index.long().clone())
+
+    def unseen_writes(self, storage: Storage) -> bool:
+        """Whether the storage changed in ways the reported writes do not account for."""
+        if self.revision is None:
+            return True
+        if self.storage_ref is not None and self.storage_ref() is not storage:
+            return True
+        revision = getattr(storage, "_mutation_revision", None)  # one bump per storage write
+        if revision is not None and int(revision) != self.revision + len(self.pending):
+            return True
+        written = sum(_numel(p) for p in self.pending)
+        if len(storage) != min(storage.max_size, self.length + written):
+            return True
+        last = next((p for p in reversed(self.pending) if _numel(p)), None)
+        cursor = getattr(storage, "_last_cursor_index", None)  # last row of the last storage write
+        if last is not None and cursor is not None and int(cursor) != _last(last):
+            return True
+        return False
+
+    def update(self, storage: Storage) -> None:
+        """Brings the layout up to date with ``storage``: the pending writes, or a rebuild after unseen writes."""
+        unseen = self.unseen_writes(storage)
+        if not unseen and not self.pending:
+            return
+        try:
+            if unseen:
+                self.rebuild(storage)
+            else:
+                self._apply_pending(storage)
+        except Exception:
+            # the stored rows are not a valid layout: check them again at the next sample
+            self.revision, self.pending = None, []
+            raise
+        self.pending = []
+        revision = getattr(storage, "_mutation_revision", None)
+        self.revision = 0 if revision is None else int(revision)
+        self.length = len(storage)
+        self.storage_ref = weakref.ref(storage)
+
+    def _layout_on(self, capacity: int, device: torch.device) -> None:
+        if self.to_end is None or self.to_end.numel() != capacity:
+            self.to_end = torch.zeros(capacity, dtype=torch.long, device=device)
+            self.from_start = torch.zeros(capacity, dtype=torch.long, device=device)
+        elif self.to_end.device != device:  # e.g. a state loaded on the CPU for a CUDA storage
+            self.to_end, self.from_start = self.to_end.to(device), self.from_start.to(device)
+
+    def _apply_pending(self, storage: Storage) -> None:
+        inner = _flat_rows(storage)
+        capacity = storage.max_size
+        device = inner.get(self.done_key).device
+        self._layout_on(capacity, device)
+        pending = [_as_index(p, device) for p in self.pending]
+        # Round-robin writes: the last `capacity` written rows are exactly the storage content, so
+        # rows written before them were overwritten. Drop them (a chunk keeps its surviving tail,
+        # which still ends its episode).
+        excess = sum(p.numel() for p in pending) - capacity
+        while excess > 0:
+            head = pending[0]
+            if head.numel() <= excess:
+                excess -= head.numel()
+                pending.pop(0)
+            else:
+                pending[0] = head[excess:]
+                excess = 0
+        for idx in pending:
+            n = idx.numel()
+            if n == 0:
+                continue
+            if n > 1 and not bool(((idx[1:] - idx[:-1]) % capacity == 1).all()):
+                raise ValueError(
+                    "HERSampler: a write went to non-consecutive storage indices "
+                    f"({idx[:8].tolist()}...). It needs the default round-robin writer, which keeps "
+                    "each episode in consecutive slots."
+                )
+            first, last = int(idx[0]), int(idx[-1])
+            contiguous = first + n <= capacity and last == first + n - 1
+            rows = slice(first, first + n) if contiguous else idx  # a slice reads and writes faster
+
+            def not_ended(n=n, first=first, last=last):
+                return (
+                    f"HERSampler: the write of {n} transitions at storage indices {first}..{last} "
+                    f"does not end an episode ({self.done_key!r} is False on its last row). "
+                    f"{_HOW_TO_WRITE} Collector(..., replay_buffer=rb) in its default "
+                    '"rollout" write mode cuts episodes wherever frames_per_batch ends: pass '
+                    'replay_write_mode="trajectory".'
+                )
+
+            to_end, from_start = self.episode_layout(inner, rows, n, lambda i, idx=idx: int(idx[i]), not_ended)
+            # An old episode whose first rows were just overwritten keeps its tail: its future
+            # goals are intact, and its start moves to the first surviving row.
+            after = (last + 1) % capacity
+            if int(self.from_start[after]) > 0 and n < capacity:
+                tail = int(self.to_end[after]) + 1
+                surviving = (after + torch.arange(tail, device=device)) % capacity
+                self.from_start[surviving] = torch.arange(tail, device=device)
+            self.to_end[rows] = to_end
+            self.from_start[rows] = from_start
+
+    def rebuild(self, storage: Storage) -> None:
+        """The layout of every stored row, read from the storage (after writes not seen)."""
+        n, capacity = len(storage), storage.max_size
+        if n == 0:
+            self.to_end = self.from_start = None
+            return
+        inner = _flat_rows(storage)
+        device = inner.get(self.done_key).device
+        self.to_end = self.from_start = None
+        self._layout_on(capacity, device)
+        if n < capacity:  # round-robin fills rows 0..n-1 in order before wrapping
+            rows, newest = slice(0, n), n - 1
+            at = lambda i: i  # noqa: E731
+        else:  # full: a ring, oldest row right after the newest one
+            newest = getattr(storage, "_last_cursor_index", None)
+            if newest is None:  # unknown (e.g. after loads): any episode end will do as the seam
+                done = _read(inner, self.done_key, slice(0, capacity)).reshape(capacity, -1).any(-1)
+                ends = done.nonzero()
+                if ends.numel() == 0:
+                    raise ValueError(
+                        f"HERSampler: no stored row ends an episode ({self.done_key!r} is False on all "
+                        f"{capacity} rows). {_HOW_TO_WRITE}"
+                    )
+                newest = int(ends[-1])
+            newest = int(newest)
+            rows = (newest + 1 + torch.arange(capacity, device=device)) % capacity
+            at = lambda i: (newest + 1 + i) % capacity  # noqa: E731
+
+        def not_ended():
+            return (
+                f"HERSampler: storage row {newest} (the newest stored row) does not end an episode "
+                f"({self.done_key!r} is False): rows written to the storage without this sampler's "
+                f"extend must hold whole episodes too. {_HOW_TO_WRITE}"
+            )
+
+        to_end, from_start = self.episode_layout(inner, rows, n, at, not_ended)
+        self.to_end[rows] = to_end
+        self.from_start[rows] = from_start
+
+    def episode_layout(self, source: TensorDictBase, rows, n: int, at: Callable[[int], int], not_ended,
+                        label: str = "storage rows") -> tuple[torch.Tensor, torch.Tensor]:
+        """Checks ``n`` rows, consecutive in write order, and returns their episode bounds.
+
+        The last row must end an episode; inside an episode (``done`` False on row ``i``) the trajectory
+        id must not change and ``ag(s_{t+1})`` of row ``i`` must be ``ag(s_t)`` of row ``i + 1``.
+        ``at(i)`` is the storage index of the ``i``-th row, for messages.
+        """
+        done = _read(source, self.done_key, rows).reshape(n, -1).any(-1)
+        if not bool(done[-1]):
+            raise ValueError(not_ended())
+        if n > 1:
+            inside = ~done[:-1]  # row i and row i + 1 belong to one episode
+            traj = _read_optional(source, self.traj_key, rows)
+            if traj is not None:
+                traj = traj.reshape(n, -1)
+                bad = inside & (traj[1:] != traj[:-1]).any(-1)
+                if bool(bad.any()):
+                    i = int(bad.nonzero()[0])
+                    raise ValueError(
+                        f"HERSampler: {self.traj_key!r} changes from {traj[i].tolist()[0]} to "
+                        f"{traj[i + 1].tolist()[0]} between {label} {at(i)} and {at(i + 1)} without a done "
+                        f"flag: an episode was cut short inside the write.{self._padding_hint(source, rows)} "
+                        f"{_HOW_TO_WRITE}"
+                    )
+            ag = _read_optional(source, self.achieved_goal_key, rows)
+            if ag is not None:
+                ag_next = _read(source, self.next_achieved_goal_key, rows)
+                bad = inside & (ag_next[:-1] != ag[1:]).reshape(n - 1, -1).any(-1)
+                if bool(bad.any()):
+                    i = int(bad.nonzero()[0])
+                    raise ValueError(
+                        f"HERSampler: the episode changes between {label} {at(i)} and {at(i + 1)} without a "
+                        f"done flag ({self.next_achieved_goal_key!r} of row {at(i)} is not "
+                        f"{self.achieved_goal_key!r} of row {at(i + 1)}): an episode cut short inside a write "
+                        f"(variable-length episodes of a batched env, flattened) or padding would give its "
+                        f"rows goals from another episode.{self._padding_hint(source, rows)} {_HOW_TO_WRITE}"
+                    )
+        return episode_bounds(done)
+
+    @staticmethod
+    def _padding_hint(source: TensorDictBase, rows) -> str:
+        mask = _read_optional(source, _MASK_KEY, rows)
+        if mask is None or bool(mask.all()):
+            return ""
+        return (
+            f" The rows hold padding ({_MASK_KEY!r} is False): Collector(trajs_per_batch=k) pads "
+            'trajectories by default (traj_format="padded"); write batch[batch["collector", "mask"]] or '
+            'use traj_format="cat".'
+        )
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "to_end": self.to_end,
+            "from_start": self.from_start,
+            "pending": [_as_index(p, None).clone() for p in self.pending],
+            "revision": self.revision,
+            "len": self.length,
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.to_end = None if state_dict["to_end"] is None else state_dict["to_end"].clone()
+        self.from_start = None if state_dict["from_start"] is None else state_dict["from_start"].clone()
+        self.pending = [torch.as_tensor(p).long() for p in state_dict["pending"]]
+        # States saved before the watermark existed have none: the layout is rebuilt from storage.
+        self.revision = state_dict.get("revision")
+        self.length = int(state_dict.get("len", 0))
+        self.storage_ref = None
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["storage_ref"] = None  # a weak reference does not pickle; the copy checks its storage again
+        return state
 
 
 def _reward_input(reward_fn: Callable, given: str | None) -> str:
