@@ -2,7 +2,7 @@
 observation layout."""
 
 from torchrl_demo.envs.curriculum import DEMO_SOURCE_KEY, ReverseCurriculum, curriculum_outcomes
-from torchrl_demo.envs.demo_reset import DEMO_START_KEY, DemoStateReset
+from torchrl_demo.envs.demo_reset import DEMO_START_KEY, DemoStateReset, RestorableEnv
 from torchrl_demo.envs.fetch import FETCH_TASKS, FetchEnv, fetch_reward_fn, make_fetch_env
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
 from torchrl_demo.envs.stack_layout import (
@@ -25,6 +25,7 @@ __all__ = [
     "DEMO_SOURCE_KEY",
     "DEMO_START_KEY",
     "DemoStateReset",
+    "RestorableEnv",
     "ReverseCurriculum",
     "curriculum_outcomes",
     "FETCH_TASKS",

@@ -8,10 +8,12 @@ of the ``T + 1`` recorded states (before each of the ``T`` steps, and the final 
 demonstration drawn uniformly from a demo set, with that demonstration's final achieved goal as
 its desired goal; otherwise it starts from the env's own reset.
 
-:class:`DemoStateReset` is a TorchRL :class:`~torchrl.envs.transforms.Transform` on a
-:class:`~torchrl_demo.envs.FetchEnv` (any Fetch or stacking task, batched in-process): the
-transform chooses, the env restores the recorded state (:meth:`FetchEnv.restore_copies`, the
-exact ``mj_setState`` restore of :mod:`torchrl_demo.envs.sim_state`). It acts on every reset,
+:class:`DemoStateReset` is a TorchRL :class:`~torchrl.envs.transforms.Transform` on any env that
+implements the small :class:`RestorableEnv` protocol (restore given copies to given states and goals,
+read the current observation, say whether recorded states fit): the transform chooses, the env
+restores. :class:`~torchrl_demo.envs.FetchEnv` implements it for every Fetch and stacking task
+(batched in-process; the exact ``mj_setState`` restore of :mod:`torchrl_demo.envs.sim_state`), and so
+does the MuJoCo-free :class:`~torchrl_demo.testing.PointGoalEnv` (its state is the point's position). It acts on every reset,
 full or partial (a collector's automatic resets of finished copies pass a ``"_reset"`` mask), after
 the env's own reset, so the episode's time limit counts the usual number of steps from the demo
 state. For worker processes, give each worker its own transform (``make_fetch_env(...,
@@ -30,7 +32,9 @@ process's copy of the transform only.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -40,10 +44,31 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_demo.envs.curriculum import DEMO_SOURCE_KEY, ReverseCurriculum
 
-__all__ = ["DEMO_START_KEY", "DemoStateReset"]
+__all__ = ["DEMO_START_KEY", "DemoStateReset", "RestorableEnv"]
 
 _ENTRIES = ("observation", "achieved_goal", "desired_goal", "is_success")
 DEMO_START_KEY = "demo_start"  # True at the first step of an episode started from a demo state
+
+
+@runtime_checkable
+class RestorableEnv(Protocol):
+    """What :class:`DemoStateReset` needs of the (base) env it is attached to.
+
+    The env's batch is its copies (batch size ``[n]``, or ``[]`` for one copy); a state is a float64
+    vector of the env's own kind (a MuJoCo ``mj_getState`` vector for :class:`~torchrl_demo.envs.FetchEnv`),
+    as a demo set records it under ``sim_state``.
+    """
+
+    def restore_copies(self, copies: Sequence[int], states: Sequence[np.ndarray], goals: Sequence[np.ndarray]) -> None:
+        """Puts copy ``copies[j]`` into state ``states[j]`` with desired goal ``goals[j]``, as the start of
+        its current episode (called right after the copy's reset: its time limit counts from there)."""
+
+    def current_observation(self) -> TensorDictBase:
+        """``observation``, ``achieved_goal``, ``desired_goal`` and ``is_success`` of every copy, now."""
+
+    def check_restorable(self, task: str, state_size: int, goal_dim: int) -> None:
+        """Raises ``ValueError`` saying why, unless states of ``state_size`` entries and goals of ``goal_dim``
+        entries recorded on ``task`` can be restored into this env."""
 
 
 class DemoStateReset(Transform):
@@ -141,42 +166,23 @@ class DemoStateReset(Transform):
         return type(self)(self.states, self.final_goals, p=self.p, task=self.task, seed=seed,
                           curriculum=copy.deepcopy(self.curriculum))
 
-    def _fetch_env(self):
-        from torchrl_demo.envs.fetch import FetchEnv
-
+    def _restorable_env(self) -> RestorableEnv:
         parent = self.parent
         base = parent.base_env if parent is not None else None
-        if not isinstance(base, FetchEnv):
+        if not isinstance(base, RestorableEnv):
             raise TypeError(
-                f"DemoStateReset restores simulator states of a torchrl_demo FetchEnv, got {type(base).__name__}; "
-                "for worker processes give each worker's FetchEnv its own transform (make_fetch_env(..., demo_reset=...))."
+                f"DemoStateReset restores recorded states into an env with restore_copies, current_observation and "
+                f"check_restorable (torchrl_demo.envs.RestorableEnv), got {type(base).__name__}; for worker processes give "
+                "each worker's env its own transform (make_fetch_env(..., demo_reset=...))."
             )
         return base
-
-    def _check(self, env) -> None:
-        from torchrl_demo.envs.sim_state import sim_state_size
-        from torchrl_demo.envs.stack_layout import same_world
-
-        if not same_world(env.task, self.task):  # a stacking task's sparse and step ids share one world
-            raise ValueError(f"DemoStateReset: the demonstrations are of {self.task!r}, the env runs {env.task!r}.")
-        size = sim_state_size(env.gym_envs[0])
-        if self.states.shape[-1] != size:
-            raise ValueError(
-                f"DemoStateReset: the recorded states have {self.states.shape[-1]} entries, this {env.task} model's "
-                f"have {size} (recorded with another model or MuJoCo version?)."
-            )
-        goal_dim = env.gym_envs[0].observation_space["desired_goal"].shape[-1]
-        if self.final_goals.shape[-1] != goal_dim:
-            raise ValueError(
-                f"DemoStateReset: the demonstrations' goals have {self.final_goals.shape[-1]} entries, the env's {goal_dim}."
-            )
 
     def set_container(self, container) -> None:
         # attached to an env: refuse a demo set of another task (or model) before any episode
         super().set_container(container)
         parent = self.parent
         if parent is not None and getattr(parent, "base_env", None) is not None:
-            self._check(self._fetch_env())
+            self._restorable_env().check_restorable(self.task, self.states.shape[-1], self.final_goals.shape[-1])
 
     def transform_observation_spec(self, observation_spec):
         observation_spec[DEMO_START_KEY] = Categorical(
@@ -219,8 +225,8 @@ class DemoStateReset(Transform):
         return self._marks(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        env = self._fetch_env()
-        n = len(env.gym_envs)
+        env = self._restorable_env()
+        n = env.batch_size.numel()
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         reset = list(range(n)) if mask is None else mask.reshape(n, -1).any(-1).nonzero().reshape(-1).tolist()
         self.resets += len(reset)

@@ -221,6 +221,25 @@ class FetchEnv(EnvBase):
         """The entries every copy would report now (observation, goals, ``is_success``)."""
         return self._out({})
 
+    def check_restorable(self, task: str, state_size: int, goal_dim: int) -> None:
+        """Raises ``ValueError`` unless simulator states of ``state_size`` entries and goals of ``goal_dim``
+        entries recorded on ``task`` fit this env (the same world: a stacking task's sparse and step ids
+        share one; the same model's state size)."""
+        from torchrl_demo.envs.sim_state import sim_state_size
+        from torchrl_demo.envs.stack_layout import same_world
+
+        if not same_world(self.task, task):
+            raise ValueError(f"DemoStateReset: the demonstrations are of {task!r}, the env runs {self.task!r}.")
+        size = sim_state_size(self.gym_envs[0])
+        if state_size != size:
+            raise ValueError(
+                f"DemoStateReset: the recorded states have {state_size} entries, this {self.task} model's "
+                f"have {size} (recorded with another model or MuJoCo version?)."
+            )
+        env_goal_dim = self.gym_envs[0].observation_space["desired_goal"].shape[-1]
+        if goal_dim != env_goal_dim:
+            raise ValueError(f"DemoStateReset: the demonstrations' goals have {goal_dim} entries, the env's {env_goal_dim}.")
+
     def close(self, *, raise_if_closed: bool = True) -> None:
         for env in self.gym_envs:
             env.close()

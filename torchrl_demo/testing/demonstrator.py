@@ -52,18 +52,26 @@ class PointGoalDemonstrator(TensorDictModuleBase):
 
 
 @torch.no_grad()
-def collect_point_demos(env: PointGoalEnv, *, seed: int, noise_scale: float = 0.0) -> TensorDictBase:
+def collect_point_demos(env: PointGoalEnv, *, seed: int, noise_scale: float = 0.0, with_states: bool = False) -> TensorDictBase:
     """One demonstrator episode per copy of ``env``: ``[env.batch_size[0], env.max_steps]``.
 
     ``env`` is seeded with ``seed`` (start positions and goals), the demonstrator's noise with
     ``seed + 1``, so a seed always gives the same demo set. It holds exactly the entries of the
-    demo-set format without simulator states (:data:`torchrl_demo.data.demos.REQUIRED_KEYS`; the
-    env has no simulator state to restore), so it goes to
+    demo-set format (:data:`torchrl_demo.data.demos.REQUIRED_KEYS`), so it goes to
     :func:`~torchrl_demo.data.demos.make_demo_buffer` or
-    :func:`~torchrl_demo.data.demos.save_demo_set` as it is.
+    :func:`~torchrl_demo.data.demos.save_demo_set` as it is; with ``with_states``, also the states
+    to restore (``sim_state`` / ``sim_goal``, and under ``"next"``: the env's state is the position, float64),
+    for :class:`~torchrl_demo.envs.DemoStateReset`.
     """
     if not isinstance(env, PointGoalEnv):
         raise TypeError(f"collect_point_demos: env must be a PointGoalEnv, got {type(env).__name__}.")
     env.set_seed(seed)
     expert = PointGoalDemonstrator(env.step_size, noise_scale=noise_scale, seed=seed + 1)
-    return env.rollout(env.max_steps, expert, break_when_any_done=False).select(*REQUIRED_KEYS)
+    rollout = env.rollout(env.max_steps, expert, break_when_any_done=False)
+    episodes = rollout.select(*REQUIRED_KEYS)
+    if with_states:  # the demo-set format's restore entries: state and goal before and after each step
+        episodes.set("is_success", rollout.get("is_success"))
+        for prefix in ((), ("next",)):
+            episodes.set((*prefix, "sim_state"), rollout.get((*prefix, "achieved_goal")).double())
+            episodes.set((*prefix, "sim_goal"), rollout.get((*prefix, "desired_goal")).double())
+    return episodes

@@ -22,10 +22,14 @@ class PointGoalEnv(EnvBase):
     action ``a_t`` writes ``s_{t+1}`` and ``r_t = r(ag(s_{t+1}), g)`` under ``"next"``.
 
     Start positions and goals are uniform in ``[-1, 1]^dim``, drawn from the env's own
-    generator (:meth:`set_seed`). Actions are clipped to ``[-1, 1]`` and detached: no gradient
+    generator (:meth:`set_seed`). It implements :class:`~torchrl_demo.envs.RestorableEnv` (its state is
+    the point's position, ``dim`` float64 entries, as :func:`~torchrl_demo.testing.collect_point_demos`
+    records it with ``with_states=True``), so :class:`~torchrl_demo.envs.DemoStateReset` works on it. Actions are clipped to ``[-1, 1]`` and detached: no gradient
     flows into the env's state, as with a simulator. Each axis moves at most ``step_size`` per
     step, so every goal can be reached when ``max_steps >= 2 / step_size``.
     """
+
+    task = "PointGoal"  # the task name of its demo sets (DemoStateReset checks it)
 
     def __init__(
         self,
@@ -94,6 +98,27 @@ class PointGoalEnv(EnvBase):
             {**obs, "reward": reward, "done": truncated.clone(), "terminated": terminated, "truncated": truncated},
             self.batch_size,
         )
+
+    def restore_copies(self, copies, states, goals) -> None:
+        """Puts copy ``copies[j]`` at position ``states[j]`` with goal ``goals[j]`` (its step count stays as
+        the reset left it)."""
+        for i, state, goal in zip(copies, states, goals, strict=True):
+            self._pos[i] = torch.as_tensor(state, dtype=self._pos.dtype)
+            self._goal[i] = torch.as_tensor(goal, dtype=self._goal.dtype)
+
+    def current_observation(self) -> TensorDictBase:
+        """``observation``, ``achieved_goal``, ``desired_goal``, ``is_success`` of every copy, now."""
+        return TensorDict(self._obs(), self.batch_size)
+
+    def check_restorable(self, task: str, state_size: int, goal_dim: int) -> None:
+        """Raises ``ValueError`` unless the states are positions of this env's ``dim`` recorded on a PointGoal task."""
+        if task != self.task:
+            raise ValueError(f"DemoStateReset: the demonstrations are of {task!r}, the env runs {self.task!r}.")
+        if state_size != self.dim or goal_dim != self.dim:
+            raise ValueError(
+                f"DemoStateReset: the recorded states have {state_size} entries and the goals {goal_dim}, this "
+                f"PointGoalEnv's have {self.dim}."
+            )
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
