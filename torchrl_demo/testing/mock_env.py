@@ -24,9 +24,9 @@ class PointGoalEnv(EnvBase):
     Start positions and goals are uniform in ``[-1, 1]^dim``, drawn from the env's own
     generator (:meth:`set_seed`). It implements :class:`~torchrl_demo.envs.RestorableEnv` (its state is
     the point's position, ``dim`` float64 entries, as :func:`~torchrl_demo.testing.collect_point_demos`
-    records it with ``with_states=True``), so :class:`~torchrl_demo.envs.DemoStateReset` works on it. Actions are clipped to ``[-1, 1]`` and detached: no gradient
-    flows into the env's state, as with a simulator. Each axis moves at most ``step_size`` per
-    step, so every goal can be reached when ``max_steps >= 2 / step_size``.
+    records it with ``with_states=True``), so :class:`~torchrl_demo.envs.DemoStateReset` works on it.
+    Actions are clipped to ``[-1, 1]`` and detached: no gradient flows into the env's state, as with
+    a simulator. Each axis moves at most ``step_size`` per step, so every goal can be reached when ``max_steps >= 2 / step_size``.
     """
 
     task = "PointGoal"  # the task name of its demo sets (DemoStateReset checks it)
