@@ -29,9 +29,9 @@ from pathlib import Path
 
 from recipes.build import flush_denormals, make_networks
 from recipes.stats import wilson_interval
-from recipes.tracking import DEFAULT_TRACKING_URI, mlflow_run_id
 from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
 from torchrl_demo.objectives import GoalDDPGLoss
+from torchrl_demo.record import DEFAULT_TRACKING_URI, mlflow_run_id
 from torchrl_demo.trainers import EVAL_TASKS, SELECTION_TASKS, evaluate, read_checkpoint
 
 TASK_SETS = {"eval": EVAL_TASKS, "select": SELECTION_TASKS}

@@ -54,7 +54,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import mlflow  # noqa: E402
 
 from recipes.stats import bootstrap_median_interval  # noqa: E402
-from recipes.tracking import DEFAULT_TRACKING_URI  # noqa: E402
+from torchrl_demo.record import DEFAULT_TRACKING_URI  # noqa: E402
 
 KEY = "eval/success_rate"
 THRESHOLDS = (0.5, 0.8, 0.9)

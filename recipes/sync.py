@@ -3,7 +3,7 @@
     python -m recipes.sync runs/<run_id> [runs/<run_id> ...] [--tracking-uri http://127.0.0.1:5000]
 
 A run directory holds everything its run logged (metrics.jsonl, tracking.json: params, tags,
-status, the artifacts' paths; recipes/tracking.py). This sends what the MLflow run lacks, creating
+status, the artifacts' paths; torchrl_demo/record/mlflow.py). This sends what the MLflow run lacks, creating
 the run if the store has none for it (tagged ``local_run_id``): metrics per (key, step), params,
 tags, the artifacts whose current version (size, mtime) was not uploaded to that URI yet, and the
 run's status. Running it twice sends nothing the second time. Default URI: the one the run logged
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 
-from recipes.tracking import LocalRun, upload
+from torchrl_demo.record import LocalRun, upload
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -41,8 +41,8 @@ from recipes.build import (  # noqa: F401  (re-exported: the recipe's building b
 from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, LogConfig, flatten, unflatten
 from recipes.presets import presets
 from recipes.records import _user, demo_set_digest, variant
-from recipes.tracking import DEFAULT_TRACKING_URI, Tracker, git_commit
 from torchrl_demo.envs import DEMO_SOURCE_KEY, DEMO_START_KEY, FetchEnv
+from torchrl_demo.record import DEFAULT_TRACKING_URI, MLflowLogger, git_commit
 from torchrl_demo.trainers import (  # noqa: F401  (read_checkpoint re-exported)
     evaluate,
     final_step_success,
@@ -58,7 +58,7 @@ from torchrl_demo.trainers import (  # noqa: F401  (read_checkpoint re-exported)
 )
 
 
-def _evaluate_start(cfg: Config, c: Components, tracker: Tracker, best_file: Path, timing: dict) -> float:
+def _evaluate_start(cfg: Config, c: Components, tracker: MLflowLogger, best_file: Path, timing: dict) -> float:
     """Evaluates the starting policy before any training, logs it at step 0 and saves it as ``best.pt``
     (an epoch replaces it only by beating it): the paper's best-of-run includes the policy a run starts
     from, so BC+HER's best is at least its BC policy. Returns its success rate."""
@@ -126,13 +126,14 @@ def _train(cfg: Config, c: Components) -> dict:
         extra = c.resumed
         start_epoch, env_steps, updates, best = extra["epoch"], extra["env_steps"], extra["updates"], extra["best"]
         pending_metrics = extra.get("metrics")
-    tracker = Tracker(  # a TorchRL Logger: the run directory first, then MLflow (recipes/tracking.py)
+    tracker = MLflowLogger(  # a TorchRL Logger: the run directory first, then MLflow (torchrl_demo/record/mlflow.py)
         cfg.log.experiment or cfg.env.task,
         uri,
         log_dir=cfg.log.out_dir,
         # repeats of one preset and seed get names of their own: the start time tells them apart
         run_name=cfg.log.run_name or f"{cfg.log.preset or cfg.log.method}-s{cfg.train.seed}-{time.strftime('%m%d-%H%M%S')}",
         run_id=cfg.log.resume,
+        sync_command="python -m recipes.sync {run_dir}",  # named in its warnings when offline
     )
     precision = resolve_precision(cfg.train.precision, cfg.train.device)  # what "auto" means on this machine
     commit = git_commit()

@@ -84,7 +84,7 @@ def test_runs_table_shows_resumes_and_gaps(tmp_path):
     for seed, logged in ((0, [1, 2, 3, 4, 5]), (1, [1, 2, 4, 5])):
         run_id = log_run("ours", "FetchPush-v4", seed, [0.1 * e for e in logged], final=(0.5, 200))
         with mlflow.start_run(run_id=run_id):
-            mlflow.set_tags({"resume/count": 1, "resume/1/epoch": 3})  # as Tracker.log_resume writes them
+            mlflow.set_tags({"resume/count": 1, "resume/1/epoch": 3})  # as MLflowLogger.log_resume writes them
             for i, e in enumerate(logged):
                 mlflow.log_metric("train/epoch", e, step=(i + 1) * 1000)
     report_main(["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--group", "g"])

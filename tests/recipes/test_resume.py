@@ -25,7 +25,7 @@ pytestmark = pytest.mark.mujoco
 KILLER = r"""
 import os, pathlib, signal, sys
 import recipes.train as train
-from recipes.tracking import Tracker
+from torchrl_demo.record import MLflowLogger
 
 point, epoch = sys.argv[1], int(sys.argv[2])
 kill = lambda: os.kill(os.getpid(), signal.SIGKILL)
@@ -38,7 +38,7 @@ if point == "after_state":
         return out
     train.save_training_state = hook
 elif point == "mid_epoch":
-    log, update, logged = Tracker.log_metrics, train.update, []
+    log, update, logged = MLflowLogger.log_metrics, train.update, []
     def log_hook(self, metrics, step):
         log(self, metrics, step)
         if "train/epoch" in metrics:  # not the starting policy's evaluation at step 0
@@ -48,7 +48,7 @@ elif point == "mid_epoch":
         if logged and logged[-1] == epoch - 1:
             kill()
         return out
-    Tracker.log_metrics, train.update = log_hook, update_hook
+    MLflowLogger.log_metrics, train.update = log_hook, update_hook
 elif point == "between_renames":
     rename, saves = pathlib.Path.rename, []
     def hook(self, target):

@@ -1,4 +1,4 @@
-"""Experiment tracking that never stops a training run: a TorchRL ``Logger`` for MLflow, local first.
+"""An MLflow logger that never stops the run it logs: a TorchRL ``Logger``, local first.
 
 Everything a run logs is written to its run directory first, then sent to MLflow:
 
@@ -6,15 +6,15 @@ Everything a run logs is written to its run directory first, then sent to MLflow
     RUN_DIR/tracking.json   experiment, run name, status, times, params, tags, the artifacts logged
                             (paths inside RUN_DIR are relative) and the MLflow run id per tracking URI
 
-:class:`Tracker` talks to MLflow only through its own ``MlflowClient(tracking_uri)`` and run id,
+:class:`MLflowLogger` talks to MLflow only through its own ``MlflowClient(tracking_uri)`` and run id,
 never through MLflow's fluent API (``mlflow.start_run``, ``mlflow.log_metric``...): a run the user
 already has active in the same process, and the process-wide tracking URI, are left alone. It
 sets no environment variables.
 
-When the store fails (unreachable at the start, or going away mid-run), the tracker warns once,
+When the store fails (unreachable at the start, or going away mid-run), the logger warns once,
 goes offline and keeps writing the run directory; it tries again after ``retry_after_s``, doubling
 the wait after each failed try up to ``max_retry_after_s``. Calls in between cost nothing. On
-reconnecting (and at the end of the run, and in ``python -m recipes.sync RUN_DIR``) it uploads
+reconnecting (and at the end of the run, and in :func:`upload` of a run directory) it uploads
 what the MLflow run lacks: the same code path every time, idempotent per metric ``(key, step)``,
 per param and per artifact version (size and mtime, recorded per tracking URI), so a crash
 between the local and the MLflow write, a reconnect or a repeated sync never duplicates a metric
@@ -24,7 +24,7 @@ its MLflow run is created on the first successful upload, tagged ``local_run_id`
 Timeouts. MLflow reads its HTTP retry policy only from process-wide environment variables
 (``MLFLOW_HTTP_REQUEST_MAX_RETRIES`` / ``_TIMEOUT``, defaults 7 retries with exponential back-off
 and 120 s): setting them here would change every other MLflow client in the process. Instead,
-before talking to an ``http(s)`` store, the tracker asks the server's ``/health`` endpoint with
+before talking to an ``http(s)`` store, the logger asks the server's ``/health`` endpoint with
 its own ``probe_timeout_s`` (one request, no retries): a server that is down or hangs costs that
 long once, then the back-off applies. A server that answers the probe and then fails the request
 itself still costs MLflow's retry policy once (set those variables in your shell for a flaky
@@ -51,14 +51,15 @@ from torchrl.record.loggers.common import _make_metrics_safe
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
-__all__ = ["DEFAULT_TRACKING_URI", "LocalRun", "Tracker", "git_commit", "mlflow_run_id", "upload"]
+__all__ = ["DEFAULT_TRACKING_URI", "LocalRun", "MLflowLogger", "git_commit", "mlflow_run_id", "upload"]
 
 _BATCH = 200  # metrics per MLflow log_batch request (MLflow's limit is 1000)
 
 
-def git_commit() -> str:
-    """The commit of the checkout the recipes run from (``+dirty`` with local changes)."""
-    root = Path(__file__).resolve().parents[1]
+def git_commit(path: str | Path | None = None) -> str:
+    """The commit of the git checkout holding ``path`` (default: the one this package is imported from),
+    ``+dirty`` with local changes to tracked files; ``"unknown"`` outside a checkout."""
+    root = Path(path) if path is not None else Path(__file__).resolve().parents[2]
     try:
         sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
         dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
@@ -109,7 +110,7 @@ class LocalRun:
         path = run_dir / cls.META
         if not path.is_file():
             raise FileNotFoundError(
-                f"{run_dir} is not a tracked run directory: no {cls.META} in it (written by recipes.tracking.Tracker)."
+                f"{run_dir} is not a tracked run directory: no {cls.META} in it (written by torchrl_demo.record.MLflowLogger)."
             )
         try:
             meta = json.loads(path.read_text())
@@ -270,7 +271,7 @@ class _Remote:
         return True
 
     def push_datasets(self, local: LocalRun, uri: str) -> int:
-        """Logs each recorded input dataset (``Tracker.log_dataset``) the MLflow run on ``uri`` lacks as an
+        """Logs each recorded input dataset (``MLflowLogger.log_dataset``) the MLflow run on ``uri`` lacks as an
         MLflow input (the run page's Datasets); returns how many it sent."""
         from mlflow.entities import Dataset, DatasetInput, InputTag
 
@@ -373,7 +374,7 @@ def mlflow_run_id(run_dir: str | Path, tracking_uri: str) -> str | None:
     return LocalRun.open(run_dir).meta["mlflow_runs"].get(tracking_uri)
 
 
-class Tracker(Logger):
+class MLflowLogger(Logger):
     """A TorchRL :class:`~torchrl.record.loggers.Logger` writing ``log_dir/<run_id>/`` and an MLflow run.
 
     Args:
@@ -381,12 +382,15 @@ class Tracker(Logger):
         tracking_uri: MLflow tracking URI (``sqlite:///mlflow.db``, ``http://host:5000``...).
 
     Keyword Args:
-        log_dir: parent of the run directories (the recipe's ``--log.out-dir``).
+        log_dir: parent of the run directories.
         run_name: MLflow run name of a new run.
         run_id: continue this run (its directory ``log_dir/run_id`` and, once reachable, its MLflow run);
             None: a new run, named by its MLflow run id (or by a local id if the store is unreachable).
         probe_timeout_s: how long an ``http(s)`` server may take to answer ``/health`` before each upload.
         retry_after_s, max_retry_after_s: wait after the first failure, doubled after each failed retry.
+        sync_command: the command that uploads a run directory later, named in the warnings of an offline
+            run, with ``{run_dir}`` where the directory goes (e.g. ``"mytool sync {run_dir}"``); None: they
+            name :func:`upload`.
 
     ``self.experiment`` is the ``mlflow.MlflowClient``; ``online`` says whether the last upload worked.
     Metrics: :meth:`log_metrics` (one row per call and step; a ``(key, step)`` already logged is not
@@ -404,10 +408,11 @@ class Tracker(Logger):
         probe_timeout_s: float = 2.0,
         retry_after_s: float = 30.0,
         max_retry_after_s: float = 600.0,
+        sync_command: str | None = None,
     ) -> None:
         if probe_timeout_s <= 0 or retry_after_s < 0 or max_retry_after_s < retry_after_s:
             raise ValueError(
-                f"Tracker: need probe_timeout_s > 0 and 0 <= retry_after_s <= max_retry_after_s, got "
+                f"MLflowLogger: need probe_timeout_s > 0 and 0 <= retry_after_s <= max_retry_after_s, got "
                 f"{probe_timeout_s}, {retry_after_s}, {max_retry_after_s}."
             )
         self.tracking_uri = tracking_uri
@@ -415,6 +420,7 @@ class Tracker(Logger):
         self.probe_timeout_s = probe_timeout_s
         self.retry_after_s = retry_after_s
         self.max_retry_after_s = max_retry_after_s
+        self.sync_command = sync_command
         self._resume_id = run_id
         self._remote: _Remote | None = None
         self._wait = retry_after_s
@@ -437,7 +443,7 @@ class Tracker(Logger):
             run_dir = log_dir / self._resume_id
             if (run_dir / LocalRun.META).is_file():
                 self.local = LocalRun.open(run_dir)
-            else:  # a run directory of the tracker before tracking.json: named by its MLflow run id
+            else:  # a run directory without tracking.json: one named by its MLflow run id
                 self.local = LocalRun.create(run_dir, run_id=self._resume_id, experiment=self.exp_name,
                                              run_name=self.run_name, tracking_uri=self.tracking_uri)
                 self.local.meta["mlflow_runs"][self.tracking_uri] = self._resume_id
@@ -465,7 +471,7 @@ class Tracker(Logger):
 
     @property
     def run_id(self) -> str:
-        """The local run id: the run directory's name, and what ``--log.resume`` takes."""
+        """The local run id: the run directory's name, and what ``run_id`` takes to continue the run."""
         return self.local.meta["run_id"]
 
     @property
@@ -485,10 +491,16 @@ class Tracker(Logger):
         return {"run_id": self.run_id, "mlflow_run_id": self.mlflow_run_id}
 
     def __repr__(self) -> str:
-        return (f"Tracker(exp_name={self.exp_name!r}, tracking_uri={self.tracking_uri!r}, run_dir={str(self.run_dir)!r}, "
+        return (f"MLflowLogger(exp_name={self.exp_name!r}, tracking_uri={self.tracking_uri!r}, run_dir={str(self.run_dir)!r}, "
                 f"online={self.online})")
 
     # -- online / offline
+    def _sync_hint(self, run_dir) -> str:
+        """How to upload ``run_dir`` later: ``sync_command`` for it, else the call of :func:`upload`."""
+        if self.sync_command is not None:
+            return self.sync_command.format(run_dir=run_dir)
+        return f"torchrl_demo.record.upload({str(run_dir)!r})"
+
     def _failed(self, err: Exception, what: str) -> None:
         self._remote = None
         self._retry_at = time.monotonic() + self._wait
@@ -498,9 +510,9 @@ class Tracker(Logger):
             # before the run directory exists (the store failed while opening): name where it will be
             where = getattr(getattr(self, "local", None), "dir", None) or f"{Path(self.log_dir)}/<run id>"
             warnings.warn(
-                f"MLflow tracking at {self.tracking_uri} failed while {what} ({type(err).__name__}: {err}); training "
-                f"goes on offline and everything is kept in {where} (metrics.jsonl, tracking.json); the tracker tries "
-                f"again in {wait:g} s and uploads what is missing, or run: python -m recipes.sync {where}",
+                f"MLflow tracking at {self.tracking_uri} failed while {what} ({type(err).__name__}: {err}); the run "
+                f"goes on offline and everything is kept in {where} (metrics.jsonl, tracking.json); the logger tries "
+                f"again in {wait:g} s and uploads what is missing, or upload it with: {self._sync_hint(where)}",
                 RuntimeWarning,
                 stacklevel=4,
             )
@@ -633,7 +645,7 @@ class Tracker(Logger):
         self.log_artifact(gif, "videos")
 
     def log_histogram(self, name: str, data: Sequence, **kwargs):
-        raise NotImplementedError("Tracker.log_histogram: MLflow has no histograms; log summary scalars, or an artifact.")
+        raise NotImplementedError("MLflowLogger.log_histogram: MLflow has no histograms; log summary scalars, or an artifact.")
 
     def local_history(self) -> list[dict]:
         """Every metrics row of this run (all processes of a resumed run), in order."""
@@ -646,7 +658,7 @@ class Tracker(Logger):
     # -- the end
     def end(self, status: str = "FINISHED") -> None:
         """Marks the run ended; if offline, one last upload attempt (back-off or not). If that fails too,
-        a warning names the ``recipes.sync`` command that uploads the rest later."""
+        a warning names how to upload the rest later (``sync_command``)."""
         if status not in ("FINISHED", "FAILED", "KILLED"):
             raise ValueError(f"end: status must be FINISHED, FAILED or KILLED, got {status!r}.")
         self.local.meta.update(status=status, end_time=_now_ms())
@@ -660,7 +672,7 @@ class Tracker(Logger):
         if self._remote is None:
             warnings.warn(
                 f"MLflow tracking at {self.tracking_uri} is unreachable at the end of the run; its data is complete in "
-                f"{self.run_dir}. Upload it later with: python -m recipes.sync {self.run_dir}",
+                f"{self.run_dir}. Upload it later with: {self._sync_hint(self.run_dir)}",
                 RuntimeWarning,
                 stacklevel=2,
             )
