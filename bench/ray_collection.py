@@ -1,6 +1,6 @@
 """Collection alone on Ray (learner off): env steps/s with 1 and with 2 local workers, side by side.
 
-Each measurement builds :func:`recipes.ray_collection.make_ray_collector` (sync mode, as the
+Each measurement builds :func:`torchrl_demo.collectors.make_ray_collector` (sync mode, as the
 recipe uses it) with ``W`` workers on one local Ray head, each worker a TorchRL ``Collector`` over
 its own batched Fetch env (``--envs-per-worker`` copies, 1 torch thread), running the recipe's
 exploring policy (MLP actor of ``--hidden`` widths + ``GoalExploration``). It takes one batch to
@@ -51,7 +51,7 @@ def _policy(task: str, hidden: tuple[int, ...], seeds):
 
 def measure_ray(args, workers: int) -> dict:
     """Env steps/s of ``workers`` Ray workers over ``args.batches`` batches after one warm-up batch."""
-    from recipes.ray_collection import make_ray_collector, worker_env_fns, worker_explore_seeds
+    from torchrl_demo.collectors import make_ray_collector, worker_env_fns, worker_explore_seeds
     from torchrl_demo.trainers import SeedTree
 
     seeds = SeedTree(args.seed)
@@ -89,7 +89,7 @@ def measure_in_process(args) -> dict:
     """The peer: TorchRL's in-process ``Collector`` on one worker's env, same batches."""
     from torchrl.collectors import Collector
 
-    from recipes.ray_collection import worker_env_fns
+    from torchrl_demo.collectors import worker_env_fns
     from torchrl_demo.trainers import SeedTree
 
     seeds = SeedTree(args.seed)
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     import ray
 
-    from recipes.ray_collection import ray_init_config
+    from torchrl_demo.collectors import ray_init_config
 
     torch.set_num_threads(1)
     counts = (1, 2)

@@ -120,7 +120,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
         with input_error("agent.init_actor", cfg.agent.init_actor):
             read_checkpoint(cfg.agent.init_actor)
     if cfg.train.collector == "ray" and cfg.ray.address is not None:
-        from recipes.ray_collection import check_ray_address
+        from torchrl_demo.collectors import check_ray_address
 
         with input_error("ray.address", cfg.ray.address):
             check_ray_address(cfg.ray.address)
@@ -295,7 +295,7 @@ def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: 
       the learner had after c - 1 cycles (sync: after c), and a seeded run is reproducible (test). The
       default, non-atomic scheme binds the worker to this process's tensors, and the optimiser's in-place
       steps would reach it mid-episode.
-    - ``ray``: :func:`recipes.ray_collection.make_ray_collector` over ``cfg.ray.workers`` workers, each on its
+    - ``ray``: :func:`torchrl_demo.collectors.make_ray_collector` over ``cfg.ray.workers`` workers, each on its
       own seed streams (docs/ray.md).
     """
     frames = cfg.env_steps_per_cycle()
@@ -322,7 +322,7 @@ def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: 
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             auto_register_policy_transforms=False, num_threads=1,
         )
-    from recipes.ray_collection import make_ray_collector, worker_env_fns, worker_explore_seeds
+    from torchrl_demo.collectors import make_ray_collector, worker_env_fns, worker_explore_seeds
 
     workers = cfg.ray.workers
     return make_ray_collector(

@@ -294,7 +294,7 @@ def gpu(store):
 def ray_cluster(store):
     """A ray build against a cluster address, stopped where TorchRL's RayCollector would connect: what the
     recipe hands it (no Ray is started; tests/recipes/test_ray.py runs the real thing)."""
-    import recipes.ray_collection as rc
+    import torchrl_demo.collectors.ray as rc
 
     seen = {}
 

@@ -7,7 +7,7 @@ weights back with ``update_policy_weights_()``). No RPC of our own: batches come
 Ray's object store, weights go out through TorchRL's ``RayWeightSyncScheme`` (a gloo process group
 between this process, rank 0, and the actors).
 
-What the recipe needs, and why the collector is built in **sync** mode (read from the installed
+What an off-policy learner needs, and why the collector is built in **sync** mode (read from the installed
 ``torchrl/collectors/distributed/ray.py``, torchrl 0.15.0):
 
 * Sync (``sync=True``): each batch asks every worker for ``frames_per_batch / num_workers`` env
@@ -39,7 +39,7 @@ same noise on every one of them.
 
 Weights: ``update_policy_weights_()`` sends ``TensorDict.from_module(policy)``, parameters **and
 buffers**, so the actor's :class:`~torchrl_demo.modules.RunningNormalizer` statistics travel with
-its weights (tests/recipes/test_ray.py checks the workers' actions against the learner's actor).
+its weights (tests/collectors/test_ray.py checks the workers' actions against the learner's actor).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ from torchrl.envs import EnvBase
 from torchrl_demo.envs import make_fetch_env
 from torchrl_demo.trainers import SeedTree
 
-__all__ = ["make_ray_collector", "ray_init_config", "worker_env_fns", "worker_explore_seeds"]
+__all__ = ["check_ray_address", "make_ray_collector", "ray_init_config", "worker_env_fns", "worker_explore_seeds"]
 
 _ADDRESS = re.compile(r"^(auto|ray://[^\s:/]+:\d+|[^\s:/]+:\d+)$")
 
@@ -140,8 +140,8 @@ def _generator_paths(policy: nn.Module) -> list[str]:
 
 
 def _in_worker(make_env: Callable[[], EnvBase], torch_threads: int) -> EnvBase:
-    """Runs in the Ray actor, before its collector exists: its torch thread count, subnormals flushed (as
-    ``recipes.train.flush_denormals``), then its env."""
+    """Runs in the Ray actor, before its collector exists: its torch thread count, subnormals flushed (as a
+    learner on the CPU does), then its env."""
     torch.set_num_threads(torch_threads)
     torch.set_flush_denormal(True)
     return make_env()
