@@ -8,22 +8,19 @@ episodes of each seed), so it widens with few seeds and with few episodes.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+from scipy.stats import binomtest
 
 __all__ = ["wilson_interval", "bootstrap_median_interval"]
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """The Wilson score interval (95 % by default) of a binomial proportion ``successes / n``."""
+def wilson_interval(successes: int, n: int, *, level: float = 0.95) -> tuple[float, float]:
+    """The Wilson score interval (95 % by default) of a binomial proportion ``successes / n``
+    (:func:`scipy.stats.binomtest`, ``proportion_ci(method="wilson")``)."""
     if n <= 0 or not 0 <= successes <= n:
         raise ValueError(f"wilson_interval: need 0 <= successes <= n and n > 0, got {successes}, {n}.")
-    p = successes / n
-    denom = 1 + z**2 / n
-    centre = (p + z**2 / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=level, method="wilson")
+    return float(ci.low), float(ci.high)
 
 
 def bootstrap_median_interval(
