@@ -3,7 +3,8 @@ functions with explicit state, and the seed tree that gives every role of a run 
 
 - :mod:`~torchrl_demo.trainers.learning`: normaliser updates and the DDPG gradient steps;
 - :mod:`~torchrl_demo.trainers.evaluation`: deterministic evaluation episodes and GIFs;
-- :mod:`~torchrl_demo.trainers.checkpoint`: checkpoints and the resumable training state;
+- :mod:`~torchrl_demo.trainers.checkpoint`: checkpoints, saved policies (:func:`save_policy`,
+  :func:`load_policy`) and the resumable training state;
 - :mod:`~torchrl_demo.trainers.seeds`: :class:`SeedTree`.
 """
 
@@ -11,9 +12,11 @@ from torchrl_demo.trainers.checkpoint import (
     find_training_state,
     load_actor,
     load_checkpoint,
+    load_policy,
     load_training_state,
     read_checkpoint,
     save_checkpoint,
+    save_policy,
     save_training_state,
 )
 from torchrl_demo.trainers.evaluation import evaluate, render_episode, save_gif
@@ -38,11 +41,13 @@ __all__ = [
     "find_training_state",
     "load_actor",
     "load_checkpoint",
+    "load_policy",
     "load_training_state",
     "read_checkpoint",
     "render_episode",
     "save_checkpoint",
     "save_gif",
+    "save_policy",
     "save_training_state",
     "sample_batches",
     "split_episodes",

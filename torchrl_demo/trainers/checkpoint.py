@@ -1,5 +1,6 @@
 """Checkpoint I/O: networks and optimisers (``checkpoint.pt`` / ``best.pt``), the actor alone for
-warm starts, and the whole training state (checkpoint + replay buffer) to resume a run."""
+warm starts, the whole training state (checkpoint + replay buffer) to resume a run, and a saved
+policy (the actor with its normalisers) that loads in one line."""
 
 from __future__ import annotations
 
@@ -7,8 +8,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.data import ReplayBuffer
 
+from torchrl_demo.envs.stack_layout import STACK_BLOCK_DIM, STACK_GRIPPER_DIM
+from torchrl_demo.modules.attention import BlockAttentionNet
+from torchrl_demo.modules.networks import GoalActor, _ActionScale, mlp
+from torchrl_demo.modules.normalizer import RunningNormalizer
 from torchrl_demo.objectives.ddpg import GoalDDPGLoss
 from torchrl_demo.trainers.learning import DDPGOptimizers
 
@@ -16,9 +23,11 @@ __all__ = [
     "find_training_state",
     "load_actor",
     "load_checkpoint",
+    "load_policy",
     "load_training_state",
     "read_checkpoint",
     "save_checkpoint",
+    "save_policy",
     "save_training_state",
 ]
 
@@ -131,3 +140,202 @@ def load_training_state(
         buffer.loads(state / "buffer")
     torch.set_rng_state(extra.pop("torch_rng"))
     return extra
+
+
+# ---------------------------------------------------------------- saved policy
+_POLICY_FORMAT = "torchrl_demo.policy"
+_POLICY_VERSION = 1
+_DEFAULT_IN_KEYS = ["observation", "desired_goal"]
+_DEFAULT_OUT_KEYS = ["action"]
+
+
+def save_policy(path: str | Path, actor: GoalActor | TensorDictModule, *, in_keys: list | None = None,
+                out_keys: list | None = None) -> Path:
+    """Writes ``actor`` with its observation / goal normalisers to a small file that
+    :func:`load_policy` turns back into a policy: ``actor = load_policy(path)``.
+
+    The file holds the actor's constructor arguments (numbers, strings and lists: the widths of
+    its network, the normalisers' sizes, ``eps`` and clips, the action bounds), its ``state_dict``
+    on the CPU (weights, normaliser statistics, action scale) and the policy's keys: no code, it
+    loads with ``torch.load(weights_only=True)``. Written atomically, as :func:`save_checkpoint`.
+
+    Args:
+        path: the file to write (its folder is created), e.g. ``runs/<id>/policy.pt``.
+        actor: a :class:`~torchrl_demo.modules.GoalActor` whose ``net`` is an MLP
+            (:func:`~torchrl_demo.modules.mlp`) or a :class:`~torchrl_demo.modules.BlockAttentionNet`,
+            as :func:`~torchrl_demo.modules.make_actor_critic` builds, or the ``TensorDictModule``
+            wrapping one (its first output, the recipe's ``policy``).
+
+    Keyword Args:
+        in_keys, out_keys: the keys of the loaded policy; by default those of the ``TensorDictModule``,
+            or ``["observation", "desired_goal"] -> ["action"]`` for a bare actor.
+
+    Raises ``TypeError`` for an actor these arguments cannot describe (another module, a subclass,
+    another network), at saving time rather than at loading time.
+    """
+    module = actor.module if isinstance(actor, TensorDictModule) else actor
+    if in_keys is None:
+        in_keys = list(actor.in_keys) if isinstance(actor, TensorDictModule) else list(_DEFAULT_IN_KEYS)
+    if out_keys is None:
+        out_keys = list(actor.out_keys) if isinstance(actor, TensorDictModule) else list(_DEFAULT_OUT_KEYS)
+    if type(module) is not GoalActor:
+        raise TypeError(
+            f"save_policy: expected a GoalActor or a TensorDictModule wrapping one (make_actor_critic's "
+            f"policy), got {type(module).__name__}."
+        )
+    spec = _actor_spec(module)
+    weights = {key: value.detach().cpu().clone() for key, value in module.state_dict().items()}
+    rebuilt = _build_actor(spec)
+    # what load_policy will build must be this actor: the same modules and the same parameter shapes
+    if repr(rebuilt.net) != repr(module.net):
+        raise TypeError(
+            f"save_policy: the actor's network is not one its constructor arguments rebuild (an MLP of Linear-ReLU "
+            f"blocks, or BlockAttentionNet):\n{module.net}"
+        )
+    try:
+        rebuilt.load_state_dict(weights)
+    except RuntimeError as err:
+        raise TypeError(f"save_policy: the actor's weights do not fit the actor its arguments rebuild: {err}") from None
+    state = {"format": _POLICY_FORMAT, "version": _POLICY_VERSION, "actor": spec, "in_keys": in_keys,
+             "out_keys": out_keys, "state_dict": weights}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_policy(path: str | Path, device: torch.device | str = "cpu") -> TensorDictModule:
+    """The policy in ``path`` as a ``TensorDictModule`` (``[observation, desired_goal] -> action``),
+    ready to act: on ``device``, in eval mode, its parameters frozen (``requires_grad_(True)`` to
+    train it further).
+
+    ``path`` is a file of :func:`save_policy`, or a recipe checkpoint (``checkpoint.pt``,
+    ``best.pt``, ``state/checkpoint.pt``): its actor is rebuilt from the shapes of its weights, with
+    the normalisers' ``eps`` and clip of its config (``agent.norm_eps``, ``agent.norm_clip``).
+    Loaded with ``weights_only=True``: the file cannot run code.
+
+    Example:
+        >>> policy = load_policy("runs/<id>/policy.pt")
+        >>> td = policy(env.reset())  # writes "action"
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"load_policy: no policy file at {path}.")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # corrupt, truncated, or holding objects weights_only refuses
+        raise ValueError(f"load_policy: {path} is not a readable policy file ({type(err).__name__}: {err}).") from None
+    if isinstance(state, dict) and state.get("format") == _POLICY_FORMAT:
+        if state.get("version") != _POLICY_VERSION:
+            raise ValueError(
+                f"load_policy: {path} is a policy file of version {state.get('version')!r}; this torchrl_demo "
+                f"reads version {_POLICY_VERSION}."
+            )
+        spec, weights = state["actor"], state["state_dict"]
+        in_keys, out_keys = state["in_keys"], state["out_keys"]
+    elif isinstance(state, dict) and all(key in state for key in ("loss", "optim", "extra")):
+        spec, weights = _spec_from_checkpoint(path, state)
+        in_keys, out_keys = list(_DEFAULT_IN_KEYS), list(_DEFAULT_OUT_KEYS)
+    else:
+        raise ValueError(
+            f"load_policy: {path} is neither a policy file written by save_policy nor a torchrl-demo checkpoint."
+        )
+    try:
+        actor = _build_actor(spec)
+        actor.load_state_dict(weights)
+    except (RuntimeError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"load_policy: the actor in {path} cannot be rebuilt: {err}") from None
+    actor.requires_grad_(False)
+    return TensorDictModule(actor, in_keys=in_keys, out_keys=out_keys).to(device).eval()
+
+
+def _norm_spec(norm: RunningNormalizer) -> dict[str, Any]:
+    return {"size": norm.size, "eps": norm.eps, "clip": norm.clip, "clip_input": norm.clip_input}
+
+
+def _mlp_spec(net: nn.Module) -> dict[str, Any]:
+    """The arguments of :func:`mlp` that build ``net`` (checked by the caller against ``net`` itself)."""
+    linears = [m for m in net.children() if isinstance(m, nn.Linear)] if type(net) is nn.Sequential else []
+    if not linears:
+        raise TypeError(f"save_policy: the actor's network is not an MLP of Linear layers:\n{net}")
+    return {
+        "in_dim": linears[0].in_features, "out_dim": linears[-1].out_features,
+        "hidden": [m.out_features for m in linears[:-1]],
+        "layer_norm": any(isinstance(m, nn.LayerNorm) for m in net.children()),
+    }
+
+
+def _actor_spec(actor: GoalActor) -> dict[str, Any]:
+    center, half = actor.scale.center.detach().cpu(), actor.scale.half_range.detach().cpu()
+    if type(actor.net) is BlockAttentionNet:
+        net = {"kind": "attention", "n_blocks": actor.net.n_blocks,
+               "action_dim": _mlp_spec(actor.net.policy)["out_dim"],
+               "query_hidden": _mlp_spec(actor.net.query)["hidden"], "hidden": _mlp_spec(actor.net.policy)["hidden"]}
+    else:
+        net = {"kind": "mlp", **_mlp_spec(actor.net)}
+    # the bounds only size the action scale; its exact buffers come with the state_dict
+    return {"net": net, "obs_norm": _norm_spec(actor.obs_norm), "goal_norm": _norm_spec(actor.goal_norm),
+            "action_low": (center - half).tolist(), "action_high": (center + half).tolist()}
+
+
+def _build_actor(spec: dict[str, Any]) -> GoalActor:
+    net_spec = dict(spec["net"])
+    kind = net_spec.pop("kind")
+    if kind == "mlp":
+        net = mlp(net_spec["in_dim"], net_spec["out_dim"], net_spec["hidden"], layer_norm=net_spec["layer_norm"])
+    elif kind == "attention":
+        net = BlockAttentionNet(net_spec["n_blocks"], net_spec["action_dim"], query_hidden=net_spec["query_hidden"],
+                                hidden=net_spec["hidden"])
+    else:
+        raise ValueError(f"unknown actor network {kind!r}; expected 'mlp' or 'attention'.")
+    scale = _ActionScale(torch.tensor(spec["action_low"]), torch.tensor(spec["action_high"]))
+    return GoalActor(net, RunningNormalizer(**spec["obs_norm"]), RunningNormalizer(**spec["goal_norm"]), scale)
+
+
+def _linear_widths(weights: dict[str, torch.Tensor], prefix: str) -> list[tuple[int, int]]:
+    """``(out, in)`` of the Linear layers of the ``nn.Sequential`` whose weights are ``prefix<i>.weight``, in order
+    (LayerNorm weights are 1-d)."""
+    layers = []
+    for key, value in weights.items():
+        rest = key[len(prefix):]
+        if key.startswith(prefix) and rest.endswith(".weight") and rest[: -len(".weight")].isdigit() and value.ndim == 2:
+            layers.append((int(rest[: -len(".weight")]), tuple(value.shape)))
+    return [shape for _, shape in sorted(layers)]
+
+
+def _spec_from_checkpoint(path: Path, state: dict[str, Any]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """The actor of a recipe checkpoint: its constructor arguments, read from the weights' shapes and the
+    run's config, and its weights."""
+    weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
+    if not weights:
+        raise ValueError(f"load_policy: {path} holds no actor weights (no 'actor.*' entries under 'loss').")
+    config = state["extra"].get("config") if isinstance(state["extra"], dict) else None
+    missing = [key for key in ("agent.norm_eps", "agent.norm_clip") if not isinstance(config, dict) or key not in config]
+    if missing:
+        raise ValueError(
+            f"load_policy: {path} has no {', '.join(missing)} in extra['config'] (the normalisers' eps and clip): "
+            "was it written by recipes.train? Save the actor with save_policy instead."
+        )
+    try:
+        obs_dim, goal_dim = weights["obs_norm.sum"].numel(), weights["goal_norm.sum"].numel()
+        center, half = weights["scale.center"], weights["scale.half_range"]
+    except KeyError as err:
+        raise ValueError(f"load_policy: the actor in {path} has no {err.args[0]!r} entry; not a GoalActor.") from None
+    norm = lambda size: {"size": size, "eps": float(config["agent.norm_eps"]), "clip": float(config["agent.norm_clip"])}  # noqa: E731
+    query, policy = _linear_widths(weights, "net.query."), _linear_widths(weights, "net.policy.")
+    if query and policy:
+        net = {"kind": "attention", "n_blocks": (obs_dim - STACK_GRIPPER_DIM) // STACK_BLOCK_DIM,
+               "action_dim": policy[-1][0], "query_hidden": [out for out, _ in query[:-1]],
+               "hidden": [out for out, _ in policy[:-1]]}
+    else:
+        layers = _linear_widths(weights, "net.")
+        if not layers:
+            raise ValueError(f"load_policy: the actor in {path} has neither an MLP nor an attention network.")
+        layer_norm = any(k.startswith("net.") and v.ndim == 1 and k.endswith(".weight") for k, v in weights.items())
+        net = {"kind": "mlp", "in_dim": layers[0][1], "out_dim": layers[-1][0],
+               "hidden": [out for out, _ in layers[:-1]], "layer_norm": layer_norm}
+    spec = {"net": net, "obs_norm": norm(obs_dim), "goal_norm": norm(goal_dim),
+            "action_low": (center - half).tolist(), "action_high": (center + half).tolist()}
+    return spec, weights
