@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from torchrl_demo.envs.stack_layout import STACK_BLOCK_DIM, STACK_GRIPPER_DIM, stack_obs_dim
-from torchrl_demo.modules.networks import mlp
+from torchrl_demo.modules.mlp import mlp
 
 __all__ = ["BlockAttentionNet"]
 

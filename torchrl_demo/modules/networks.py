@@ -8,21 +8,11 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from torchrl_demo.modules.attention import BlockAttentionNet
+from torchrl_demo.modules.mlp import mlp
 from torchrl_demo.modules.normalizer import RunningNormalizer
 
-__all__ = ["mlp", "GoalActor", "GoalCritic", "QEnsemble", "make_actor_critic"]
-
-
-def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], *, layer_norm: bool = False) -> nn.Sequential:
-    """``Linear-ReLU`` blocks of widths ``hidden`` followed by a linear output layer;
-    ``layer_norm=True``: ``Linear-LayerNorm-ReLU`` blocks (RLPD's and RFCL's critics, against value
-    over-estimation on actions away from the data)."""
-    layers: list[nn.Module] = []
-    for width in hidden:
-        layers += [nn.Linear(in_dim, width), *([nn.LayerNorm(width)] if layer_norm else []), nn.ReLU()]
-        in_dim = width
-    layers.append(nn.Linear(in_dim, out_dim))
-    return nn.Sequential(*layers)
+__all__ = ["GoalActor", "GoalCritic", "QEnsemble", "make_actor_critic"]
 
 
 class QEnsemble(nn.Module):
@@ -155,8 +145,6 @@ def make_actor_critic(
     if actor == "mlp":
         actor_net = mlp(obs_dim + goal_dim, action_dim, hidden)
     elif actor == "attention":
-        from torchrl_demo.modules.attention import BlockAttentionNet
-
         if n_blocks is None:
             raise ValueError("make_actor_critic: actor='attention' needs n_blocks (the stacking task's block count).")
         actor_net = BlockAttentionNet(n_blocks, action_dim)

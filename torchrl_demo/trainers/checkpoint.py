@@ -14,7 +14,8 @@ from torchrl.data import ReplayBuffer
 
 from torchrl_demo.envs.stack_layout import STACK_BLOCK_DIM, STACK_GRIPPER_DIM
 from torchrl_demo.modules.attention import BlockAttentionNet
-from torchrl_demo.modules.networks import GoalActor, _ActionScale, mlp
+from torchrl_demo.modules.mlp import mlp
+from torchrl_demo.modules.networks import GoalActor, _ActionScale
 from torchrl_demo.modules.normalizer import RunningNormalizer
 from torchrl_demo.objectives.ddpg import GoalDDPGLoss
 from torchrl_demo.trainers.learning import DDPGOptimizers
