@@ -59,7 +59,6 @@ __all__ = [
     "PICK_AND_PLACE_XML",
     "build_stack_spec",
     "sample_block_xy",
-    "stack_max_episode_steps",
 ]
 
 PICK_AND_PLACE_XML = os.path.join(
@@ -86,11 +85,6 @@ _PARKING = [(1.1, 0.45 + 0.1 * k) for k in range(MAX_STACK_BLOCKS)]
 
 class BlockPlacementError(RuntimeError):
     """The blocks' start positions could not be sampled within the draw budget."""
-
-
-def stack_max_episode_steps(n_blocks: int) -> int:
-    """Time limit of ``FetchStack{N}``: 50 steps per pick-and-place, ``50 * (N - 1)``; 50 for N = 1."""
-    return 50 * max(n_blocks - 1, 1)
 
 
 def _copy_fields(dst, src: dict) -> None:

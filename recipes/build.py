@@ -34,7 +34,7 @@ from torchrl_demo.envs import (
     make_fetch_env,
     parse_stack_task,
 )
-from torchrl_demo.envs.fetch import _stack_spec, register_fetch_envs
+from torchrl_demo.envs.fetch import _stack_spec
 from torchrl_demo.envs.stack_layout import same_world
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
@@ -107,7 +107,6 @@ def build(cfg: Config, segment: int = 0) -> Components:
     cfg.validate()
     if cfg.log.verbose:
         keep_dependency_notices()
-    _check_episode_length(cfg)
     # validate() allows a missing demo.path only for the task's default set with demo.collect_missing
     if cfg.demo.path is not None and cfg.demo.collect_missing and not Path(cfg.demo.path).exists():
         _collect_default_demos(cfg.env.task, cfg.demo.path)
@@ -384,18 +383,6 @@ def _check_resumable(saved: dict, given: dict) -> None:
     if diff:
         lines = ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in sorted(diff.items()))
         raise ValueError(f"--log.resume: the options differ from the saved run's ({lines}); pass the same preset and flags.")
-
-
-def _check_episode_length(cfg: Config) -> None:
-    import gymnasium as gym
-
-    register_fetch_envs()
-    limit = gym.spec(cfg.env.task).max_episode_steps
-    if limit != cfg.env.max_episode_steps:
-        raise ConfigError(
-            f"{flag('env.max_episode_steps')} {cfg.env.max_episode_steps}: {cfg.env.task} is truncated after "
-            f"{limit} steps; set {flag('env.max_episode_steps')} {limit}."
-        )
 
 
 def has_fast_bfloat16(device: str) -> bool:

@@ -9,10 +9,30 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from torchrl_demo.envs.fetch import FETCH_TASKS
+from torchrl_demo.envs.fetch import FETCH_TASKS, max_episode_steps
 from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
 
 TASK_IDS = (*FETCH_TASKS, *STACK_TASKS)
+
+
+# the presets' short task names (recipes/presets.py: TASK-METHOD)
+TASKS = {
+    "reach": "FetchReach-v4",
+    "push": "FetchPush-v4",
+    "slide": "FetchSlide-v4",
+    "pick-and-place": "FetchPickAndPlace-v4",
+}
+
+
+def default_demo_path(task: str) -> str:
+    """Where ``demo.collect_missing`` puts a task's default demo set (100 scripted episodes, seed 0):
+    ``demos/data/push_100``, ``demos/data/stack3_100`` (one per block count: the sparse and step
+    stacking tasks share a world, and HER recomputes every reward)."""
+    if task in STACK_TASKS:
+        n, _ = parse_stack_task(task)
+        return f"demos/data/stack{n}_100"
+    short = next(k for k, v in TASKS.items() if v == task)
+    return f"demos/data/{short.replace('-', '_')}_100"
 
 
 @dataclass
@@ -133,7 +153,7 @@ class DemoConfig:
     curriculum_threshold: float = 0.6
     """Reverse curriculum: the share of successes in that window that moves the start back (in (0, 1])."""
     collect_missing: bool = False
-    """If `path` is the task's default demo set (recipes.presets.default_demo_path, e.g.
+    """If `path` is the task's default demo set (default_demo_path, e.g.
     demos/data/push_100) and does not exist, make it first: 100 episodes of the default scripted
     demonstrator, seed 0 (python -m demos.collect --task TASK --episodes 100 --out PATH). Any other
     missing `path` is an error."""
@@ -432,6 +452,10 @@ def config_problems(cfg: Config) -> list[str]:
         return not bad.intersection(keys)
 
     env, train, demo, agent = cfg.env, cfg.train, cfg.demo, cfg.agent
+    if valid("env.task", "env.max_episode_steps") and env.max_episode_steps != max_episode_steps(env.task):
+        limit = max_episode_steps(env.task)
+        problems.append(f"{flag('env.max_episode_steps')} {env.max_episode_steps}: {env.task} is truncated after {limit} "
+                        f"steps; set {flag('env.max_episode_steps')} {limit}")
     per_cycle = ("env.num_envs", "train.episodes_per_env", "env.max_episode_steps", "train.collector", "ray.workers")
     steps = cfg.env_steps_per_cycle() if valid(*per_cycle) else None
     updates = train.updates_per_step * steps if steps is not None and valid("train.updates_per_step") else None
@@ -454,8 +478,6 @@ def config_problems(cfg: Config) -> list[str]:
         why = f"agent.lambda_bc={agent.lambda_bc}" if bc else "train.collect=False (offline BC)"
         problems.append(f"{flag('demo.path')}: {why} needs demonstrations: set --demo.path")
     if valid("demo.path", "demo.collect_missing", "env.task") and demo.path is not None and not Path(demo.path).exists():
-        from recipes.presets import default_demo_path  # presets import this module
-
         default = default_demo_path(env.task)
         if not (demo.collect_missing and Path(demo.path).resolve() == Path(default).resolve()):
             hint = (f"; {flag('demo.collect_missing')} makes only the task's default set, {default}"

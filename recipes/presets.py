@@ -18,38 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 
-from recipes.config import AgentConfig, Config, EnvConfig, ExploreConfig, LogConfig, TrainConfig
-from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
-
-TASKS = {
-    "reach": "FetchReach-v4",
-    "push": "FetchPush-v4",
-    "slide": "FetchSlide-v4",
-    "pick-and-place": "FetchPickAndPlace-v4",
-}
-
+from recipes.config import TASKS, AgentConfig, Config, EnvConfig, ExploreConfig, LogConfig, TrainConfig, default_demo_path
+from torchrl_demo.envs.fetch import max_episode_steps
+from torchrl_demo.envs.stack_layout import stack_task_id
 
 # the stacking tasks of the paper's table (Stack1 starts solved: g_A is block A's start)
 STACK_SIZES = range(2, 7)
-
-
-def default_demo_path(task: str) -> str:
-    """Where ``demo.collect_missing`` puts a task's default demo set (100 scripted episodes, seed 0):
-    ``demos/data/push_100``, ``demos/data/stack3_100`` (one per block count: the sparse and step
-    stacking tasks share a world, and HER recomputes every reward)."""
-    if task in STACK_TASKS:
-        n, _ = parse_stack_task(task)
-        return f"demos/data/stack{n}_100"
-    short = next(k for k, v in TASKS.items() if v == task)
-    return f"demos/data/{short.replace('-', '_')}_100"
-
-
-def episode_steps(task: str) -> int:
-    """The task's time limit: 50 on Fetch, ``50 * (N - 1)`` for stacking N > 1 blocks (50 for N = 1)."""
-    if task in STACK_TASKS:
-        n, _ = parse_stack_task(task)
-        return 50 * max(n - 1, 1)
-    return 50
 
 
 def _with(cfg: Config, **sections) -> Config:
@@ -66,7 +40,7 @@ def her(task: str) -> Config:
     products where the hardware has bfloat16 units (``--train.precision auto``; ``--train.collector sync
     --train.precision float32`` is the synchronous float32 loop)."""
     return Config(
-        env=EnvConfig(task=task, num_envs=2, max_episode_steps=episode_steps(task)),
+        env=EnvConfig(task=task, num_envs=2, max_episode_steps=max_episode_steps(task)),
         train=TrainConfig(collector="async", precision="auto"),
     )
 
@@ -160,7 +134,7 @@ def paper(task: str) -> Config:
     """DDPG+HER with Nair et al. (2018)'s Training Details: 4x256, batch N=1024, uniform +-10% noise,
     random actions with p=0.1, L2 regularisation 5e-3, Adam 1e-3, gamma 0.98."""
     return Config(
-        env=EnvConfig(task=task, num_envs=2, max_episode_steps=episode_steps(task)),
+        env=EnvConfig(task=task, num_envs=2, max_episode_steps=max_episode_steps(task)),
         agent=AgentConfig(hidden=(256, 256, 256, 256), weight_decay=PAPER_WEIGHT_DECAY),
         explore=ExploreConfig(**PAPER_EXPLORATION),
         train=TrainConfig(batch_size=1024, collector="async", precision="auto"),

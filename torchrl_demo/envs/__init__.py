@@ -3,7 +3,7 @@ observation layout."""
 
 from torchrl_demo.envs.curriculum import DEMO_SOURCE_KEY, ReverseCurriculum, curriculum_outcomes
 from torchrl_demo.envs.demo_reset import DEMO_START_KEY, DemoStateReset, RestorableEnv
-from torchrl_demo.envs.fetch import FETCH_TASKS, FetchEnv, fetch_reward_fn, make_fetch_env
+from torchrl_demo.envs.fetch import FETCH_TASKS, FetchEnv, fetch_reward_fn, make_fetch_env, max_episode_steps
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
 from torchrl_demo.envs.stack_layout import (
     MAX_STACK_BLOCKS,
@@ -40,6 +40,7 @@ __all__ = [
     "StackReward",
     "fetch_reward_fn",
     "make_fetch_env",
+    "max_episode_steps",
     "parse_stack_task",
     "split_stack_goal",
     "split_stack_observation",

@@ -29,15 +29,26 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
-from torchrl_demo.envs.stack_layout import STACK_TASKS
+from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task
 
 if TYPE_CHECKING:
     from gymnasium.envs.registration import EnvSpec
 
-__all__ = ["FETCH_TASKS", "FetchEnv", "make_fetch_env", "fetch_reward_fn", "register_fetch_envs"]
+__all__ = ["FETCH_TASKS", "FetchEnv", "make_fetch_env", "fetch_reward_fn", "max_episode_steps", "register_fetch_envs"]
 
 FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4")
 _OBS_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+def max_episode_steps(task: str) -> int:
+    """The time limit of ``task``, the one rule the stacking tasks' registration, the presets and the
+    recipe's check read: 50 on Fetch (gymnasium-robotics' registration), ``50 * (N - 1)`` for stacking
+    N > 1 blocks (one pick-and-place per 50 steps), 50 for N = 1."""
+    if task in STACK_TASKS:
+        return 50 * max(parse_stack_task(task)[0] - 1, 1)
+    if task in FETCH_TASKS:
+        return 50
+    raise ValueError(f"max_episode_steps: unknown task {task!r}; expected one of {FETCH_TASKS + STACK_TASKS}.")
 
 
 def register_fetch_envs() -> None:
