@@ -179,7 +179,7 @@ def collect(
     demonstrator = make_demonstrator(task, quality, seed, style=style)
     kept, videos, attempts, successes, failures, regrasped = [], [], 0, 0, {}, 0
     max_attempts = max_attempts or (episodes * 20 if only_success else episodes)
-    bar = tqdm.tqdm(total=episodes, desc=f"demos {task}", disable=not progress)
+    bar = tqdm.tqdm(total=episodes, desc=f"demos {task}", disable=None if progress else True)  # None: off unless a tty
     while len(kept) < episodes and attempts < max_attempts:
         td, frames = record_episode(env, demonstrator, episode_seed(seed, attempts), render=len(videos) < render)
         attempts += 1
