@@ -16,15 +16,17 @@ next to the set (needs MUJOCO_GL=egl or osmesa on a machine without a display).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
+import sys
 import time
 from pathlib import Path
+from typing import Annotated, Literal, NoReturn
 
 import numpy as np
 import torch
 import tqdm
+import tyro
 from tensordict import TensorDict
 
 import envs  # noqa: F401  (registers the FetchStack* ids with gymnasium)
@@ -211,42 +213,75 @@ def collect(
     return torch.stack(kept), stats, videos
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True, choices=(*FETCH_TASKS, *STACK_TASKS))
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--out", required=True, help="directory of the demo set")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--style", default="scripted", choices=STYLES,
-                        help="demonstrator: scripted (per-step random errors) or person (situation-dependent errors; "
-                        f"{', '.join(sorted(PERSON_DEMONSTRATORS))} only)")
-    parser.add_argument("--quality", type=float, default=None,
-                        help="--style person: 0..1, its imperfections are scaled by 1 - quality "
-                        f"(default {DEFAULT_PERSON_QUALITY.quality})")
-    # quality flags default to the task's DEFAULT_QUALITY (or DEFAULT_PERSON_QUALITY) (demos/scripted.py)
-    parser.add_argument("--action-noise", type=float, default=None, help="std of Gaussian action noise")
-    parser.add_argument("--hesitation", type=float, default=None, help="probability of pausing per step")
-    parser.add_argument("--drop", type=float, default=None, help="probability per step of opening the fingers while carrying")
-    parser.add_argument("--gain", type=float, default=None, help="position gain of the controller")
-    # FetchStack* only (StackQuality)
-    parser.add_argument("--grasp-error", type=float, default=None, help="stacking: std (m) of the grasp point's offset")
-    parser.add_argument("--release-height", type=float, default=None, help="stacking: release height (m) per tower level")
-    parser.add_argument("--place-error", type=float, default=None, help="stacking: std (m) of the aim error per tower level")
-    parser.add_argument("--only-success", action="store_true", help="keep only successful demos")
-    parser.add_argument("--render", type=int, default=0, help="write GIFs of the first N demos")
-    parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
+TASKS = (*FETCH_TASKS, *STACK_TASKS)
+PROG = "python -m demos.collect"
+# a quality flag: None keeps the task's default (DEFAULT_QUALITY, or DEFAULT_PERSON_QUALITY for --style person)
+QualityFlag = Annotated[float | None, tyro.conf.arg(metavar="FLOAT", help_behavior_hint="(default: the task's)")]
+PersonQualityFlag = Annotated[
+    float | None, tyro.conf.arg(metavar="FLOAT", help_behavior_hint=f"(default: {DEFAULT_PERSON_QUALITY.quality})")
+]
+
+
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m demos.collect``."""
+
+    task: Literal[TASKS]
+    """the task to demonstrate"""
+    out: str
+    """directory of the demo set"""
+    episodes: int = 100
+    """how many demos the set holds"""
+    seed: int = 0
+    """seed of the episodes' resets and of the demonstrator's noise"""
+    style: Literal[STYLES] = "scripted"
+    """demonstrator: scripted (per-step random errors) or person (situation-dependent errors; Push, Slide, PickAndPlace)"""
+    quality: PersonQualityFlag = None
+    """--style person: 0..1, its imperfections are scaled by 1 - quality"""
+    action_noise: QualityFlag = None
+    """std of Gaussian action noise"""
+    hesitation: QualityFlag = None
+    """probability of pausing per step"""
+    drop: QualityFlag = None
+    """probability per step of opening the fingers while carrying"""
+    gain: QualityFlag = None
+    """position gain of the controller"""
+    grasp_error: QualityFlag = None
+    """FetchStack* only: std (m) of the grasp point's offset"""
+    release_height: QualityFlag = None
+    """FetchStack* only: release height (m) per tower level"""
+    place_error: QualityFlag = None
+    """FetchStack* only: std (m) of the aim error per tower level"""
+    only_success: bool = False
+    """keep only successful demos"""
+    render: int = 0
+    """write GIFs of the first N demos"""
+    overwrite: bool = False
+    """replace an existing set at --out"""
+    no_progress: bool = False
+    """no progress bar"""
+
+
+def _refuse(problem: str) -> NoReturn:
+    """A bad command line: one line naming the flag on stderr, exit status 2."""
+    print(f"{PROG}: error: {problem}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def cli(argv: list[str] | None = None) -> tuple[Args, Quality]:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``) and the quality its flags give the
+    task's demonstrator, checked before anything is collected."""
+    args = tyro.cli(Args, args=argv, prog=PROG, description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
     if args.style == "person":
         if args.task not in PERSON_DEMONSTRATORS:
-            parser.error(f"--style person: no person-like demonstrator for {args.task}; available: "
-                         f"{', '.join(sorted(PERSON_DEMONSTRATORS))}.")
+            _refuse(f"--style person: no person-like demonstrator for {args.task}; available: "
+                    f"{', '.join(sorted(PERSON_DEMONSTRATORS))}.")
         if args.quality is not None and not (np.isfinite(args.quality) and 0.0 <= args.quality <= 1.0):
-            parser.error(f"--quality must be a number in [0, 1] (1: no imperfections), got {args.quality}.")
+            _refuse(f"--quality must be a number in [0, 1] (1: no imperfections), got {args.quality}.")
         base = DEFAULT_PERSON_QUALITY
     elif args.quality is not None:
-        parser.error("--quality: only with --style person (the scripted style's quality flags are --action-noise, "
-                     "--hesitation, --drop, --gain).")
+        _refuse("--quality: only with --style person (the scripted style's quality flags are --action-noise, "
+                "--hesitation, --drop, --gain).")
     else:
         base = DEFAULT_QUALITY[args.task]
     # every quality flag given reaches the task's quality; a stacking flag for another task is an error
@@ -255,11 +290,16 @@ def main(argv: list[str] | None = None) -> dict:
     ignored = sorted(f for f in given if f not in {f.name for f in dataclasses.fields(base)})
     if ignored:
         names = ", ".join("--" + f.replace("_", "-") for f in ignored)
-        parser.error(f"{names}: only for the FetchStack* tasks, not {args.task}.")
+        _refuse(f"{names}: only for the FetchStack* tasks, not {args.task}.")
     try:
         quality = dataclasses.replace(base, **given)
     except ValueError as err:  # a value out of its range (Quality checks them)
-        parser.error(str(err))
+        _refuse(str(err))
+    return args, quality
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args, quality = cli(argv)
     start = time.perf_counter()
     episodes, stats, videos = collect(
         args.task, args.episodes, quality=quality, seed=args.seed, only_success=args.only_success,

@@ -10,19 +10,38 @@ machine.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+import sys
 import time
+
+import tyro
+
+PROG = "python -m demos.env_speed"
+
+
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m demos.env_speed``."""
+
+    steps: int = 2000
+    """steps per task"""
+    rounds: int = 5
+    """the steps of each task are split into this many rounds"""
+    tasks: tuple[str, ...] = ("FetchPickAndPlace-v4", *(f"FetchStack{n}-v0" for n in range(1, 7)))
+    """the gymnasium ids to time"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``), checked: a bad value exits with status 2."""
+    args = tyro.cli(Args, args=argv, prog=PROG, description=__doc__)
+    if args.steps < args.rounds or args.rounds < 1:
+        print(f"{PROG}: error: --steps ({args.steps}) must be >= --rounds ({args.rounds}) >= 1.", file=sys.stderr)
+        raise SystemExit(2)
+    return args
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=2000, help="steps per task")
-    parser.add_argument("--rounds", type=int, default=5, help="the steps of each task are split into this many rounds")
-    default = ["FetchPickAndPlace-v4", *(f"FetchStack{n}-v0" for n in range(1, 7))]
-    parser.add_argument("--tasks", nargs="*", default=default)
-    args = parser.parse_args(argv)
-    if args.steps < args.rounds or args.rounds < 1:
-        parser.error(f"--steps ({args.steps}) must be >= --rounds ({args.rounds}) >= 1.")
+    args = cli(argv)
     import gymnasium as gym
     import torch
 

@@ -11,10 +11,13 @@ another). Needs a headless OpenGL on a machine without a display: ``MUJOCO_GL=eg
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+import sys
 from pathlib import Path
+from typing import Annotated, NoReturn
 
 import numpy as np
+import tyro
 
 # Closer than Fetch's default camera (distance 2.5), looking at the table where the blocks are.
 CAMERA = {"distance": 1.1, "azimuth": 150.0, "elevation": -28.0, "lookat": np.array([1.3, 0.75, 0.52])}
@@ -48,29 +51,57 @@ def render_frames(task: str, states: np.ndarray, goals: np.ndarray, *, size: int
     return frames
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("demo_set", help="directory of a demo set with simulator states")
-    parser.add_argument("--episode", type=int, default=None, help="episode index (default: the first successful one)")
-    parser.add_argument("--gif", default=None, help="write a GIF of the episode here")
-    parser.add_argument("--gif-every", type=int, default=3, help="GIF: every k-th step")
-    parser.add_argument("--gif-size", type=int, default=160, help="GIF: frame width and height in pixels")
-    parser.add_argument("--png", default=None, help="write a PNG strip of the episode here")
-    parser.add_argument("--png-frames", type=int, default=8, help="PNG strip: number of frames, evenly spaced")
-    parser.add_argument("--png-size", type=int, default=200, help="PNG strip: frame width and height in pixels")
-    args = parser.parse_args(argv)
+PROG = "python -m demos.render"
+
+
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m demos.render``."""
+
+    demo_set: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="DEMO_SET")]
+    """directory of a demo set with simulator states"""
+    episode: Annotated[int | None, tyro.conf.arg(metavar="INT", help_behavior_hint="(default: the first successful one)")] = None
+    """episode index"""
+    gif: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """write a GIF of the episode here"""
+    gif_every: int = 3
+    """GIF: every k-th step"""
+    gif_size: int = 160
+    """GIF: frame width and height in pixels"""
+    png: Annotated[str | None, tyro.conf.arg(metavar="PATH")] = None
+    """write a PNG strip of the episode here"""
+    png_frames: int = 8
+    """PNG strip: number of frames, evenly spaced"""
+    png_size: int = 200
+    """PNG strip: frame width and height in pixels"""
+
+
+def _refuse(problem: str) -> NoReturn:
+    """A bad command line: one line naming the flag on stderr, exit status 2."""
+    print(f"{PROG}: error: {problem}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``), checked before anything is rendered."""
+    args = tyro.cli(Args, args=argv, prog=PROG, description=__doc__)
     if args.gif is None and args.png is None:
-        parser.error("nothing to write: give --gif and/or --png.")
+        _refuse("nothing to write: give --gif and/or --png.")
     for flag in ("gif_every", "gif_size", "png_frames", "png_size"):
         if getattr(args, flag) < 1:
-            parser.error(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}.")
+            _refuse(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}.")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = cli(argv)
     import imageio.v2 as imageio
 
     from torchrl_demo.data.demos import load_demo_set
 
     episodes, meta = load_demo_set(args.demo_set)
     if not meta["has_sim_state"]:
-        parser.error(f"{args.demo_set}: the set has no simulator states to render.")
+        _refuse(f"{args.demo_set}: the set has no simulator states to render.")
     i = pick_episode(episodes, args.episode)
     ep = episodes[i]
     # the T + 1 states of the episode: s_0 .. s_{T-1}, then s_T after the last step

@@ -10,12 +10,14 @@ PickAndPlace, so that a loaded machine still gives comparable numbers. ``--torch
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+import sys
 import time
 
 import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
+import tyro
 
 import envs  # noqa: F401  (registers FetchStack*)
 from torchrl_demo.envs.stack_layout import MAX_STACK_BLOCKS, stack_task_id
@@ -39,12 +41,30 @@ def _torchrl_steps_per_s(env, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--torchrl", action="store_true", help="also time make_fetch_env(task, num_envs=1)")
-    args = parser.parse_args(argv)
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m envs.speed``."""
+
+    steps: int = 1000
+    """steps per task and round"""
+    rounds: int = 3
+    """interleaved rounds (the median round is printed)"""
+    torchrl: bool = False
+    """also time make_fetch_env(task, num_envs=1)"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
+    args = tyro.cli(Args, args=argv, prog="python -m envs.speed", description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
+    if args.steps < 1 or args.rounds < 1:
+        print(f"python -m envs.speed: error: --steps and --rounds must be >= 1, got {args.steps}, {args.rounds}.",
+              file=sys.stderr)
+        raise SystemExit(2)
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = cli(argv)
     import torch
 
     torch.set_num_threads(1)

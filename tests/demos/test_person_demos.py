@@ -142,7 +142,7 @@ def test_cli_records_style_and_quality(tmp_path):
 @pytest.mark.parametrize(
     "flags, message",
     [
-        (["--task", "FetchPush-v4", "--style", "robot"], "argument --style: invalid choice: 'robot'"),
+        (["--task", "FetchPush-v4", "--style", "robot"], "invalid choice 'robot' for argument '--style'"),
         (["--task", "FetchReach-v4", "--style", "person"], "--style person: no person-like demonstrator for FetchReach-v4"),
         (["--task", "FetchPush-v4", "--style", "person", "--quality", "1.5"], "--quality must be a number in [0, 1]"),
         (["--task", "FetchPush-v4", "--style", "person", "--quality", "nan"], "--quality must be a number in [0, 1]"),
