@@ -7,28 +7,15 @@ weights back with ``update_policy_weights_()``). No RPC of our own: batches come
 Ray's object store, weights go out through TorchRL's ``RayWeightSyncScheme`` (a gloo process group
 between this process, rank 0, and the actors).
 
-What an off-policy learner needs, and why the collector is built in **sync** mode (read from the installed
-``torchrl/collectors/distributed/ray.py``, torchrl 0.15.0):
-
-* Sync (``sync=True``): each batch asks every worker for ``frames_per_batch / num_workers`` env
-  steps and waits for all of them (``_sync_iterator``), then stacks them ``[num_workers, n_envs,
-  T']``. Every batch has exactly ``frames_per_batch`` env steps, so the configured updates per env
-  step hold exactly. A worker's inner ``Collector`` keeps its envs running across batches, so a
-  batch holds whole episodes only if ``T'`` is a multiple of the episode length: we require
-  ``frames_per_batch`` to be a multiple of ``num_workers x episode_frames`` (Fetch episodes have a
-  fixed length and never terminate early). The next batch is requested only when the learner
-  asks for it, i.e. after its update and ``update_policy_weights_()``: every step of batch ``k+1``
-  is taken with the weights after update ``k``, **no policy lag**, as the in-process collector.
-  The price: the learner and the workers take turns (the workers run in parallel with each
-  other, not with the learner).
-* Async (``sync=False``, ``_async_iterator``): each yielded batch is ``frames_per_batch`` steps
-  of the first worker that is ready, and that worker is sent back to collect *before* the learner
-  has updated (at least one batch of policy lag, more for a slow worker); which worker's episodes
-  make up a cycle depends on timing (not reproducible); a weight update sent to a busy actor
-  waits behind its running collection (Ray actors run one call at a time); and the batches in
-  flight when ``total_frames`` is reached are collected and dropped. Episodes are not split
-  there, but the learner's "exact updates per env step with fresh weights" is lost, so we do not
-  use it.
+The collector is built in **sync** mode: each batch asks every worker for ``frames_per_batch /
+num_workers`` env steps and waits for all of them, so every batch has exactly ``frames_per_batch`` env
+steps (the configured updates per env step hold exactly) and holds whole episodes when
+``frames_per_batch`` is a multiple of ``num_workers x episode_frames`` (required here; Fetch episodes
+have a fixed length and never terminate early). The next batch is requested only when the learner asks
+for it, after its update and ``update_policy_weights_()``: every step of batch ``k+1`` is taken with the
+weights after update ``k``, **no policy lag**, as with the in-process collector. The price: the learner
+and the workers take turns (the workers run in parallel with each other, not with the learner). Why not
+async mode: docs/ray.md, "Sync and async mode".
 
 Streams: every worker must draw its own tasks and its own exploration noise. The caller gives
 one env constructor per worker (:func:`worker_env_fns`: worker ``w`` gets the copies
@@ -65,17 +52,29 @@ _ADDRESS = re.compile(r"^(auto|ray://[^\s:/]+:\d+|[^\s:/]+:\d+)$")
 def ray_init_config(address: str | None, *, num_cpus: int, log_to_driver: bool = False) -> dict:
     """The ``ray.init`` keyword arguments for ``address``.
 
-    ``None``: a new head on this machine only (``address="local"``: never an existing cluster
-    found through ``RAY_ADDRESS``), ``num_cpus`` CPU slots, no dashboard (and
-    :func:`make_ray_collector` turns usage reports off). Its peers talk over this machine's own
-    address: Ray 2.60 replaces a node address of 127.0.0.1 by the machine's routable one on Linux
-    (``services.resolve_ip_for_localhost``) and its servers listen on all interfaces, so a local
-    head cannot be confined to the loopback interface from here. Otherwise ``"auto"``
-    (the cluster this machine belongs to, started with ``ray start``), ``"HOST:PORT"`` (its
-    head's GCS, usually port 6379) or ``"ray://HOST:PORT"`` (Ray Client, usually port 10001).
-    ``log_to_driver=False``: the workers' stdout/stderr stay in Ray's session logs
-    (``/tmp/ray/session_latest/logs``); Ray prefixes each forwarded line with the actor's repr,
-    which for a TorchRL collector spans some 30 lines. Errors still reach the learner as exceptions.
+    Args:
+        address: ``None``: a new head on this machine only (``address="local"``: never an existing
+            cluster found through ``RAY_ADDRESS``), ``num_cpus`` CPU slots, no dashboard (and
+            :func:`make_ray_collector` turns usage reports off); its peers talk over this machine's own
+            address, not only the loopback interface (docs/ray.md, "One machine"). Otherwise ``"auto"``
+            (the cluster this machine belongs to, started with ``ray start``), ``"HOST:PORT"`` (its
+            head's GCS, usually port 6379) or ``"ray://HOST:PORT"`` (Ray Client, usually port 10001).
+
+    Keyword Args:
+        num_cpus: CPU slots of a local head (>= 1; not used with an address).
+        log_to_driver: False: the workers' stdout/stderr stay in Ray's session logs
+            (``/tmp/ray/session_latest/logs``); Ray prefixes each forwarded line with the actor's repr,
+            which for a TorchRL collector spans some 30 lines. Errors still reach the learner as exceptions.
+
+    Returns:
+        A dict of ``ray.init`` keyword arguments. Raises ``ValueError`` for a malformed address.
+
+    Examples:
+        >>> from torchrl_demo.collectors import ray_init_config
+        >>> ray_init_config(None, num_cpus=3)["address"]
+        'local'
+        >>> ray_init_config("auto", num_cpus=1)
+        {'address': 'auto', 'log_to_driver': False}
     """
     if address is None:
         if num_cpus < 1:
@@ -92,7 +91,12 @@ def ray_init_config(address: str | None, *, num_cpus: int, log_to_driver: bool =
 def check_ray_address(address: str, timeout: float = 5.0) -> None:
     """Raises ValueError unless ``address`` is well formed and, for ``HOST:PORT`` and
     ``ray://HOST:PORT``, something accepts a TCP connection there within ``timeout`` seconds (checked
-    before any worker is started, so a wrong address is one line, not a hang in ``ray.init``)."""
+    before any worker is started, so a wrong address is one line, not a hang in ``ray.init``).
+
+    Args:
+        address: ``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"`` (:func:`ray_init_config`).
+        timeout: seconds to wait for the TCP connection.
+    """
     import socket
 
     ray_init_config(address, num_cpus=1)  # the form
@@ -113,9 +117,23 @@ def worker_env_fns(
     whose copies are seeded with the streams ``("train_env", segment, w * num_envs + i)``.
 
     The copy ranges of the workers are disjoint, so no two envs of the run share a stream; with one
-    worker they are the in-process collector's (copies ``0 .. num_envs - 1``). A ``demo_reset``
-    (:class:`~torchrl_demo.envs.DemoStateReset`) reaches worker ``w`` as ``demo_reset.for_worker(w)``,
-    its own stream of reset choices. Other keyword arguments go to ``make_fetch_env`` as they are."""
+    worker they are the in-process collector's (copies ``0 .. num_envs - 1``).
+
+    Args:
+        task: the Fetch or stacking task (:func:`~torchrl_demo.envs.make_fetch_env`).
+
+    Keyword Args:
+        seeds: the run's :class:`~torchrl_demo.trainers.SeedTree`.
+        num_workers: constructors to return (>= 1).
+        num_envs: env copies per worker (>= 1).
+        segment: the run segment of the streams (0 for a fresh run).
+        demo_reset: a :class:`~torchrl_demo.envs.DemoStateReset`; worker ``w`` gets
+            ``demo_reset.for_worker(w)``, its own stream of reset choices.
+        **env_kwargs: go to ``make_fetch_env`` as they are.
+
+    Returns:
+        ``num_workers`` ``functools.partial`` objects, each building one worker's env.
+    """
     if num_workers < 1 or num_envs < 1:
         raise ValueError(f"worker_env_fns: num_workers and num_envs must be >= 1, got {num_workers}, {num_envs}.")
     streams = seeds.env_seeds("train_env", num_workers * num_envs, segment)
@@ -130,7 +148,22 @@ def worker_env_fns(
 
 def worker_explore_seeds(seeds: SeedTree, num_workers: int, segment: int = 0) -> list[int]:
     """One exploration seed per worker: the streams ``("explore", segment, w)`` (worker 0 gets the
-    in-process run's stream, ``SeedTree.generator("explore", segment)``)."""
+    in-process run's stream, ``SeedTree.generator("explore", segment)``).
+
+    Args:
+        seeds: the run's :class:`~torchrl_demo.trainers.SeedTree`.
+        num_workers: seeds to return.
+        segment: the run segment of the streams.
+
+    Returns:
+        ``num_workers`` ints, for :func:`make_ray_collector`'s ``explore_seeds``.
+
+    Examples:
+        >>> from torchrl_demo.collectors import worker_explore_seeds
+        >>> from torchrl_demo.trainers import SeedTree
+        >>> len(set(worker_explore_seeds(SeedTree(0), 3)))
+        3
+    """
     return [seeds.int_seed("explore", segment, w) for w in range(num_workers)]
 
 
@@ -172,9 +205,8 @@ def make_ray_collector(
     Keyword Args:
         frames_per_batch: env steps per batch, over all workers; a multiple of
             ``num_workers * episode_frames``.
-        total_frames: env steps after which the iterator stops (> 0: torchrl 0.15's
-            ``RayCollector`` yields nothing for the ``-1`` its docstring calls "run indefinitely",
-            its loop runs while ``collected_frames < total_frames``).
+        total_frames: env steps after which the iterator stops, > 0 (``RayCollector`` yields nothing
+            for ``-1``: docs/ray.md, "Sync and async mode").
         num_workers: Ray actors, one per ``create_env_fn``.
         episode_frames: env steps of one round of whole episodes of one worker's env: its batch
             size times the episode length (``n_envs * 50`` on Fetch).
@@ -189,9 +221,10 @@ def make_ray_collector(
             several workers, which would all draw the same noise from the pickled copy.
         log_to_driver: forward the workers' output to this process (:func:`ray_init_config`).
 
-    A local head started here is shut down by the collector's ``shutdown()``; a runtime this
-    process was already connected to is left running. The weights are sent once here, so the
-    (one-time) weight-sync setup is paid before the first batch.
+    Returns:
+        The ``RayCollector``, its weights sent once already (so the one-time weight-sync setup is paid
+        before the first batch). A local head started here is shut down by the collector's
+        ``shutdown()``; a runtime this process was already connected to is left running.
     """
     import ray
 
