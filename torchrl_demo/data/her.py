@@ -83,7 +83,17 @@ def her_goal_offsets(
     ``"future"``, ``offset`` is uniform in ``{0, ..., to_end}``, i.e. ``ag(s_{t+1}) .. ag(s_T)``
     (baselines: ``t + 1 + floor(U * (T - t))`` on its ``ag`` array of length ``T + 1``).
 
-    Random numbers come from ``generator`` (on its own device) and are moved to ``to_end``'s.
+    Args:
+        to_end: int64 ``[B]``, rows from each sampled row to the last row of its episode
+            (:func:`episode_bounds`).
+        from_start: int64 ``[B]``, rows from the first row of its episode to it; needed by
+            ``"episode"`` only (None otherwise).
+
+    Keyword Args:
+        strategy: ``"future"``, ``"final"`` or ``"episode"`` (:data:`HER_STRATEGIES`).
+        relabel_prob: probability that a row is relabelled (``1 - 1/(1+k)``).
+        generator: the ``torch.Generator`` of the draws (on its own device; they are moved to
+            ``to_end``'s); None: torch's global one.
 
     Returns:
         ``(relabel, offset)``: bool ``[B]`` and int64 ``[B]``, on ``to_end``'s device.
@@ -176,6 +186,16 @@ class HERSampler(Sampler):
         reward_input: ``"goals"`` or ``"tensordict"``, the form of ``reward_fn``; ``None``
             (default) reads it from the signature (two required positional arguments: goals, one:
             a tensordict) and raises ``TypeError`` where the signature does not tell.
+
+    Examples:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_demo.data import HERSampler
+        >>> from torchrl_demo.testing import PointGoalEnv
+        >>> env = PointGoalEnv(num_envs=2)  # episodes of 10 steps
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=HERSampler(env.reward_fn, k=4), batch_size=8)
+        >>> _ = rb.extend(env.rollout(10, break_when_any_done=False).reshape(-1))  # 2 whole episodes, flat
+        >>> rb.sample()["her_relabelled"].shape
+        torch.Size([8])
     """
 
     def __init__(

@@ -18,9 +18,26 @@ class PackedTensorStorage(LazyTensorStorage):
     large buffer misses the caches ``B`` times per entry (11 entries for a Fetch transition).
     Here every entry is a column slice of one ``[max_size, D]`` buffer per dtype: a sampled row's
     entries sit in a few adjacent cache lines, read once for all of them. Same API, same
-    contents (the entries are strided views); measured in ``bench/her_sampling.py``.
+    contents (the entries are strided views); sampling speed: docs/benchmarks.md, "HER sampling".
 
     Only for TensorDict data and 1-dimensional storages (``ndim=1``).
+
+    Args:
+        max_size: capacity in rows (transitions).
+
+    Keyword Args:
+        device: device of the buffers (``"auto"``: the first write's).
+        ndim: must be 1.
+        compilable, consolidated, shared_init, cleanup_memmap: as :class:`~torchrl.data.LazyTensorStorage`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_demo.data import PackedTensorStorage
+        >>> storage = PackedTensorStorage(100)
+        >>> storage.set(range(4), TensorDict({"a": torch.zeros(4, 3), "b": torch.ones(4, 2)}, batch_size=[4]))
+        >>> storage.get([0, 1])["b"].shape
+        torch.Size([2, 2])
     """
 
     def _init_standard(self, data) -> None:
