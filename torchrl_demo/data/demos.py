@@ -65,7 +65,19 @@ SIM_STATE_KEYS: dict[tuple, torch.dtype] = {
 
 
 class DemoSetError(ValueError):
-    """A demo set on disk is missing, malformed, or does not fit the env it is used with."""
+    """A demo set on disk is missing, malformed, or does not fit the env it is used with.
+
+    Args:
+        *args: as ``ValueError``: the message, which names the file, the entry and what was expected.
+
+    Examples:
+        >>> from torchrl_demo.data import DemoSetError, load_demo_set
+        >>> try:
+        ...     load_demo_set("no_such_demo_set")
+        ... except DemoSetError as err:
+        ...     print(isinstance(err, ValueError))
+        True
+    """
 
 
 def _name(key: tuple) -> str:
@@ -96,8 +108,20 @@ def save_demo_set(
 ) -> dict[str, Any]:
     """Writes ``episodes`` (``[num_episodes, T]`` with :data:`REQUIRED_KEYS`) as a demo set.
 
-    Returns the metadata written to ``metadata.json``. Refuses to replace an existing set unless
-    ``overwrite``.
+    Args:
+        path: the demo set's directory (created).
+        episodes: ``[num_episodes, T]`` with :data:`REQUIRED_KEYS`, and all or none of
+            :data:`SIM_STATE_KEYS` (the states for resets to demonstration states).
+
+    Keyword Args:
+        task: the task id the episodes were recorded on (a stacking set's shapes must fit its block count).
+        generator: the demonstrator and its settings, stored in the metadata.
+        seed: the seed the episodes were collected with (None: unknown).
+        extra: more metadata fields.
+        overwrite: replace a non-empty ``path``; False (default): refuse with ``FileExistsError``.
+
+    Returns:
+        The metadata written to ``metadata.json``.
     """
     path = Path(path)
     if episodes.ndim != 2:
@@ -215,6 +239,17 @@ def _check_task_layout(task: str, keys: dict[str, Any], where: Path) -> None:
 def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tuple[TensorDict, dict[str, Any]]:
     """Loads and validates a demo set; returns ``(episodes [num_episodes, T], metadata)``.
 
+    Args:
+        path: the demo set's directory.
+
+    Keyword Args:
+        task: the task the set must be of (None: any).
+        env: an env whose observation, goal and action shapes the set must have (None: not checked).
+
+    Returns:
+        ``(episodes, metadata)``: the episodes in memory (a ``TensorDict`` ``[num_episodes, T]``) and the
+        contents of ``metadata.json``.
+
     Raises :class:`DemoSetError` naming the file, the entry and what was expected for: a missing
     or unreadable ``metadata.json``, another format, another task than ``task`` (for stacking
     tasks the message says whether the block count or the reward differs), a stacking set whose
@@ -287,7 +322,13 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
 
 def check_demo_set_fits(path: str | Path, metadata: dict[str, Any], env) -> None:
     """Raises :class:`DemoSetError` unless the per-step shapes of a demo set (its ``metadata``, as
-    :func:`load_demo_set` returns it) are the ones ``env`` gives and takes."""
+    :func:`load_demo_set` returns it) are the ones ``env`` gives and takes.
+
+    Args:
+        path: the demo set's directory (named in the message).
+        metadata: its metadata.
+        env: a TorchRL env with ``observation``, ``achieved_goal`` and ``desired_goal`` entries.
+    """
     data_dir = Path(path) / "episodes"
     spec = env.observation_spec_unbatched if hasattr(env, "observation_spec_unbatched") else env.observation_spec
     act = env.action_spec_unbatched if hasattr(env, "action_spec_unbatched") else env.action_spec
@@ -315,10 +356,21 @@ def make_demo_buffer(
 ) -> TensorDictReplayBuffer:
     """A buffer holding exactly the demo transitions, relabelled by a :class:`HERSampler`.
 
-    ``episodes`` is ``[num_episodes, T]`` (as loaded) or flat whole episodes. Rows get
-    ``is_demo = True``. The storage has exactly the demos' size and the buffer is filled once;
-    agent data goes to its own buffer, so demos are never overwritten. ``generator``: the
-    ``torch.Generator`` of its sampling and relabelling (None: torch's global one).
+    Rows get ``is_demo = True``. The storage has exactly the demos' size and the buffer is filled
+    once; agent data goes to its own buffer, so demos are never overwritten.
+
+    Args:
+        episodes: ``[num_episodes, T]`` (as loaded) or flat whole episodes.
+        reward_fn: the goal reward HER recomputes, ``reward_fn(achieved_goal, desired_goal)``.
+
+    Keyword Args:
+        batch_size: rows per ``sample()``.
+        strategy, k: the :class:`HERSampler`'s.
+        generator: the ``torch.Generator`` of its sampling and relabelling (None: torch's global one).
+
+    Returns:
+        A ``TensorDictReplayBuffer`` over a ``LazyTensorStorage`` of the demo rows (:data:`REQUIRED_KEYS`
+        and ``is_demo``).
     """
     flat = episodes.reshape(-1) if episodes.ndim == 2 else episodes
     flat = flat.select(*REQUIRED_KEYS).clone()  # simulator states are for resets, not for replay
