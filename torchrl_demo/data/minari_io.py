@@ -34,7 +34,19 @@ def _minari():
 
 
 def export_minari(demo_dir: str | Path, dataset_id: str, *, author: str = "torchrl-demo", description: str | None = None):
-    """Writes the demo set in ``demo_dir`` as the local Minari dataset ``dataset_id``."""
+    """Writes the demo set in ``demo_dir`` as the local Minari dataset ``dataset_id``.
+
+    Args:
+        demo_dir: a demo set (:func:`~torchrl_demo.data.load_demo_set` validates it).
+        dataset_id: the Minari dataset id.
+
+    Keyword Args:
+        author: the dataset's author.
+        description: its description (None: the task and the set's success rate).
+
+    Returns:
+        The ``minari.MinariDataset`` that ``minari.create_dataset_from_buffers`` returns.
+    """
     import gymnasium as gym
 
     from torchrl_demo.envs.fetch import register_fetch_envs
@@ -79,9 +91,19 @@ def export_minari(demo_dir: str | Path, dataset_id: str, *, author: str = "torch
 def import_minari(dataset_id: str, out_dir: str | Path, *, task: str | None = None, overwrite: bool = False) -> dict:
     """Converts the local Minari dataset ``dataset_id`` into a demo set in ``out_dir``.
 
-    The task is the dataset's env id unless given. Every episode must have the same length (the
-    demo set is ``[num_episodes, T]``); ``is_success`` must be in the infos; simulator states are
-    kept if present.
+    Every episode must have the same length (the demo set is ``[num_episodes, T]``); ``is_success``
+    must be in the infos; simulator states are kept if present.
+
+    Args:
+        dataset_id: the local Minari dataset.
+        out_dir: the demo set's directory.
+
+    Keyword Args:
+        task: the demo set's task; None: the dataset's env id.
+        overwrite: replace a non-empty ``out_dir``.
+
+    Returns:
+        The metadata written (:func:`~torchrl_demo.data.save_demo_set`).
     """
     minari, _ = _minari()
     dataset = minari.load_dataset(dataset_id)
