@@ -23,9 +23,13 @@ for the selection set), at the checkpoint's env step (its update count for offli
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
+import sys
 from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
 
 from recipes.build import flush_denormals, make_networks
 from recipes.stats import wilson_interval
@@ -117,23 +121,50 @@ def checkpoints_of(run_ids: list[str], out_dir: str | Path) -> list[Path]:
     return paths
 
 
+TRACKING_URI_HINT = f"$MLFLOW_TRACKING_URI, else {DEFAULT_TRACKING_URI}"
+
+
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m recipes.evaluate``."""
+
+    checkpoints: Annotated[
+        tyro.conf.Positional[tuple[str, ...]], tyro.conf.arg(metavar="CHECKPOINT", help_behavior_hint="(these and/or --run)")
+    ] = ()
+    """checkpoint files (runs/<run_id>/checkpoint.pt or best.pt)"""
+    run: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    """a run id: its checkpoint.pt and best.pt"""
+    out_dir: str = "runs"
+    """where the runs' directories are (the recipe's --log.out-dir)"""
+    episodes: int = 200
+    """episodes per checkpoint"""
+    tasks: Literal[tuple(sorted(TASK_SETS))] = "eval"
+    """eval: the fixed tasks the report uses; select: a disjoint set for choosing configurations"""
+    num_envs: int = 10
+    """copies stepped together (the task set depends on it)"""
+    parallel: bool = False
+    """step the copies in worker processes"""
+    log_to_run: bool = False
+    """log each result to its checkpoint's MLflow run"""
+    tracking_uri: Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint=f"(default: {TRACKING_URI_HINT})")] = None
+    """MLflow tracking URI (--log-to-run)"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``), checked: a bad value exits with status 2."""
+    args = tyro.cli(Args, args=argv, prog="python -m recipes.evaluate", description=__doc__,
+                    config=(tyro.conf.FlagCreatePairsOff,))
+    if not args.checkpoints and not args.run:
+        print("python -m recipes.evaluate: error: give checkpoint files or --run RUN_ID", file=sys.stderr)
+        raise SystemExit(2)
+    uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
+    return dataclasses.replace(args, tracking_uri=uri)
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoints", nargs="*", help="checkpoint files (runs/<run_id>/checkpoint.pt or best.pt)")
-    parser.add_argument("--run", action="append", default=[], help="a run id: its checkpoint.pt and best.pt (repeatable)")
-    parser.add_argument("--out-dir", default="runs", help="where the runs' directories are (the recipe's --log.out-dir)")
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--tasks", choices=sorted(TASK_SETS), default="eval",
-                        help="eval: the fixed tasks the report uses; select: a disjoint set for choosing configurations")
-    parser.add_argument("--num-envs", type=int, default=10, help="copies stepped together (the task set depends on it)")
-    parser.add_argument("--parallel", action="store_true", help="step the copies in worker processes")
-    parser.add_argument("--log-to-run", action="store_true", help="log each result to its checkpoint's MLflow run")
-    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI))
-    args = parser.parse_args(argv)
+    args = cli(argv)
     flush_denormals()  # a policy with subnormal weights runs several times slower otherwise
-    paths = [Path(p) for p in args.checkpoints] + checkpoints_of(args.run, args.out_dir)
-    if not paths:
-        parser.error("give checkpoint files or --run RUN_ID")
+    paths = [Path(p) for p in args.checkpoints] + checkpoints_of(list(args.run), args.out_dir)
     client = None
     if args.log_to_run:
         import mlflow

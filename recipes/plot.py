@@ -5,15 +5,18 @@
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
+import sys
 from pathlib import Path
+from typing import Annotated
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import mlflow  # noqa: E402
+import tyro  # noqa: E402
 
 
 def curve(client: mlflow.MlflowClient, run_id: str, key: str) -> tuple[list[int], list[float]]:
@@ -42,13 +45,33 @@ def plot_curves(
     return Path(out)
 
 
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m recipes.plot``."""
+
+    run_ids: Annotated[tyro.conf.Positional[tuple[str, ...]], tyro.conf.arg(metavar="RUN_ID", help_behavior_hint="(required)")]
+    """MLflow run ids (one or more)"""
+    out: str
+    """the PNG to write"""
+    tracking_uri: Annotated[
+        str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
+    ] = None
+    """MLflow tracking URI"""
+    title: Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: the run ids)")] = None
+    """the figure's title"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
+    args = tyro.cli(Args, args=argv, prog="python -m recipes.plot", description=__doc__)
+    if not args.run_ids:
+        print("python -m recipes.plot: error: give at least one RUN_ID.", file=sys.stderr)
+        raise SystemExit(2)
+    return dataclasses.replace(args, tracking_uri=args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run_ids", nargs="+")
-    parser.add_argument("--out", required=True)
-    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
-    parser.add_argument("--title", default=None)
-    args = parser.parse_args(argv)
+    args = cli(argv)
     client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
     series = {}
     for run_id in args.run_ids:

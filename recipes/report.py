@@ -40,18 +40,20 @@ The files are also logged as artifacts of a run named ``report`` in the experime
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import statistics
 import tempfile
 from collections import defaultdict
 from pathlib import Path
+from typing import Annotated
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import mlflow  # noqa: E402
+import tyro  # noqa: E402
 
 from recipes.stats import bootstrap_median_interval  # noqa: E402
 from torchrl_demo.record import DEFAULT_TRACKING_URI  # noqa: E402
@@ -376,18 +378,39 @@ def _checkpoint_file(client, run_id: str, stem: str, out_dir: str | Path) -> Pat
         return None
 
 
+TRACKING_URI_HINT = f"$MLFLOW_TRACKING_URI, else {DEFAULT_TRACKING_URI}"
+
+
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m recipes.report``."""
+
+    tracking_uri: Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint=f"(default: {TRACKING_URI_HINT})")] = None
+    """MLflow tracking URI"""
+    out: str = "docs/report"
+    """directory of report.md and the figures"""
+    group: Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: every run)")] = None
+    """only runs tagged with this group (--log.group)"""
+    evaluate_missing: bool = False
+    """re-evaluate (and log) the checkpoints of runs that have no re-evaluation yet"""
+    out_dir: str = "runs"
+    """the runs' local directories (for --evaluate-missing)"""
+    episodes: int = 200
+    """episodes per re-evaluation (--evaluate-missing)"""
+    smooth_episodes: int = 50
+    """steps-to-threshold: pool per-epoch evaluations over at least this many episodes"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
+    args = tyro.cli(Args, args=argv, prog="python -m recipes.report", description=__doc__,
+                    config=(tyro.conf.FlagCreatePairsOff,))
+    uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
+    return dataclasses.replace(args, tracking_uri=uri)
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI))
-    parser.add_argument("--out", default="docs/report")
-    parser.add_argument("--group", default=None, help="only runs tagged with this group (--log.group)")
-    parser.add_argument("--evaluate-missing", action="store_true",
-                        help="re-evaluate (and log) the checkpoints of runs that have no re-evaluation yet")
-    parser.add_argument("--out-dir", default="runs", help="the runs' local directories (for --evaluate-missing)")
-    parser.add_argument("--episodes", type=int, default=200, help="episodes per re-evaluation (--evaluate-missing)")
-    parser.add_argument("--smooth-episodes", type=int, default=50,
-                        help="steps-to-threshold: pool per-epoch evaluations over at least this many episodes")
-    args = parser.parse_args(argv)
+    args = cli(argv)
     client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
     runs = collect_runs(client, args.group)
     if not runs:

@@ -12,20 +12,40 @@ to. Exit status 1 if an artifact's file is gone.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+import sys
+from typing import Annotated
+
+import tyro
 
 from torchrl_demo.record import LocalRun, upload
 
 
+@dataclasses.dataclass
+class Args:
+    """The command line of ``python -m recipes.sync``."""
+
+    run_dirs: Annotated[tyro.conf.Positional[tuple[str, ...]], tyro.conf.arg(metavar="RUN_DIR", help_behavior_hint="(required)")]
+    """run directories, e.g. runs/<run_id>"""
+    tracking_uri: Annotated[
+        str | None, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: the one the run logged to)")
+    ] = None
+    """MLflow tracking URI"""
+    probe_timeout: float = 10.0
+    """seconds an http(s) server may take to answer /health"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
+    args = tyro.cli(Args, args=argv, prog="python -m recipes.sync", description=__doc__)
+    if not args.run_dirs:
+        print("python -m recipes.sync: error: give at least one RUN_DIR.", file=sys.stderr)
+        raise SystemExit(2)
+    return args
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(
-        prog="python -m recipes.sync", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="a run directory, e.g. runs/<run_id>")
-    parser.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: the one the run logged to)")
-    parser.add_argument("--probe-timeout", type=float, default=10.0,
-                        help="seconds an http(s) server may take to answer /health (default 10)")
-    args = parser.parse_args(argv)
+    args = cli(argv)
     results, missing = [], []
     for run_dir in args.run_dirs:
         try:

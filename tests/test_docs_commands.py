@@ -4,8 +4,9 @@
   `python -m ...` / `bash run.sh ...` span outside code blocks that is a complete command (no
   `<placeholder>`, `[optional]`, `...` or UPPER-CASE synopsis word), is parsed by the command's
   own parser, in this process, without running it (a dry run): a stale preset, flag or value
-  fails here. `python -m MODULE` and `python PATH.py` go through the module's ``cli(args)`` (the
-  recipe's preset + flags, validated) or its ``main(argv)`` with argparse stopped right after
+  fails here. `python -m MODULE` and `python PATH.py` go through the module's ``cli(args)`` (its
+  tyro command line parsed and checked, nothing run; for the recipe, preset + flags -> a validated
+  config) or, for a script still on argparse, its ``main(argv)`` with argparse stopped right after
   parsing; `bash run.sh train ARGS` is `recipes.train` (with run.sh's own default when ARGS is
   empty); `bash run.sh test ARGS` checks that every `-m` marker is registered. Every other line
   of a bash block must be one of the known external commands below: an unrecognised line fails
@@ -22,7 +23,6 @@ import contextlib
 import importlib
 import importlib.util
 import re
-import runpy
 import shlex
 import sys
 import tomllib
@@ -166,6 +166,17 @@ def _run_sh_default_train_args() -> list[str]:
     return shlex.split(m.group(1))
 
 
+def _load_script(path: Path):
+    """``path`` imported as a module (not ``__main__``: it runs nothing), kept in ``sys.modules`` so
+    that tyro finds its dataclasses' source (field docstrings) and resolves their annotations."""
+    name = f"docs_dry_run_{path.stem}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 def _dry_run(argv: list[str], where: str) -> None:
     """Parses ``argv`` (a command as typed) with the parser of the program it names, running nothing."""
     if argv[:2] == ["bash", "run.sh"]:
@@ -190,11 +201,11 @@ def _dry_run(argv: list[str], where: str) -> None:
     else:
         path, args = ROOT / argv[1], argv[2:]
         assert path.is_file(), f"{where}: no script {argv[1]}"
-        module = argparse.Namespace(**runpy.run_path(str(path), run_name="docs_dry_run"))  # not __main__: runs nothing
+        module = _load_script(path)
         name = argv[1]
     if not args and where != "help":  # a bare `python -m MODULE` names the program: its --help must work
         args = ["--help"]
-    if hasattr(module, "cli"):  # recipes.train: preset + flags -> validated Config, nothing built
+    if hasattr(module, "cli"):  # the command line parsed and checked, nothing built or run
         with _inputs_stand_in():
             module.cli(args)
         return None
@@ -237,7 +248,11 @@ def test_inline_synopses_are_only_synopses():
             assert SYNOPSIS.search(entry.split(": ", 1)[1]), entry
 
 
-@pytest.mark.parametrize("module", sorted({"recipes.train", "recipes.sync", "recipes.evaluate", "recipes.report"}))
+@pytest.mark.parametrize(
+    "module",
+    sorted({"recipes.train", "recipes.sync", "recipes.evaluate", "recipes.report", "recipes.plot", "demos.collect",
+            "demos.render", "demos.env_speed", "envs.speed"}),
+)
 def test_help_exits_cleanly(module, capsys):
     argv = ["python", "-m", module, *(["push-her"] if module == "recipes.train" else []), "--help"]
     with pytest.raises(SystemExit) as exit_:
