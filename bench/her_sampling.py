@@ -27,13 +27,15 @@ with ``add`` in the timed loops, as in training.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import time
 import traceback
+from typing import Literal
 
 import numpy as np
 import torch
+import tyro
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -251,14 +253,29 @@ def ms(values) -> float:
     return statistics.median(values) * 1e3
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000])
-    parser.add_argument("--cycles", type=int, default=15, help="training cycles (1 write + 40 samples) per buffer")
-    parser.add_argument("--iters", type=int, default=40, help="write-then-sample iterations per buffer")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--skip", nargs="*", default=[], choices=["torchrl", "sb3"])
-    args = parser.parse_args()
+@dataclasses.dataclass
+class Args:
+    """The command line of ``bench/her_sampling.py``."""
+
+    sizes: list[int] = dataclasses.field(default_factory=lambda: [1_000_000, 10_000])
+    """buffer sizes (transitions)"""
+    cycles: int = 15
+    """training cycles (1 write + 40 samples) per buffer"""
+    iters: int = 40
+    """write-then-sample iterations per buffer"""
+    threads: int = 1
+    """torch threads"""
+    skip: tuple[Literal["torchrl", "sb3"], ...] = ()
+    """peers not to time"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
+    return tyro.cli(Args, args=argv, prog="python bench/her_sampling.py", description=__doc__)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = cli(argv)
     torch.set_num_threads(args.threads)
     print(
         f"sample({BATCH}), writes of {N_ENVS} episodes x {T} steps; torch threads={args.threads}; "

@@ -20,11 +20,12 @@ prints the median time of a block per path and their ratio.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import time
 
 import torch
+import tyro
 from tensordict import TensorDict
 
 from torchrl_demo.modules import make_actor_critic
@@ -101,14 +102,29 @@ def block(loss, optims, target_update, batches) -> float:
     return time.perf_counter() - t0
 
 
-def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--updates", type=int, default=400, help="updates per path (a multiple of 40)")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--demo-batch", type=int, default=128)
-    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256])
-    args = parser.parse_args(argv)
+@dataclasses.dataclass
+class Args:
+    """The command line of ``bench/loss_speed.py``."""
+
+    updates: int = 400
+    """updates per path (a multiple of 40)"""
+    threads: int = 1
+    """torch threads"""
+    batch: int = 256
+    """agent rows per batch"""
+    demo_batch: int = 128
+    """demo rows per batch"""
+    hidden: list[int] = dataclasses.field(default_factory=lambda: [256, 256, 256])
+    """hidden layer widths of both networks"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
+    return tyro.cli(Args, args=argv, prog="python bench/loss_speed.py", description=__doc__)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = cli(argv)
     torch.set_num_threads(args.threads)
     batches = make_batches(BLOCK, args.batch, args.demo_batch)
     paths = {"goal": goal_path(tuple(args.hidden), args.demo_batch),

@@ -21,15 +21,17 @@ the peer that tells Ray's own cost per batch.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import statistics
+import sys
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 import torch  # noqa: E402
+import tyro  # noqa: E402
 from tensordict.nn import TensorDictSequential  # noqa: E402
 
 T = 50  # Fetch episodes are 50 steps, never terminated early
@@ -77,7 +79,7 @@ def measure_ray(args, workers: int) -> dict:
             batch = next(batches)
             if batch.numel() != frames:
                 raise RuntimeError(f"bench: a batch of {batch.numel()} env steps, expected {frames}")
-            if args.weight_sync:
+            if not args.no_weight_sync:
                 collector.update_policy_weights_()
         wall = time.perf_counter() - start
     finally:
@@ -109,24 +111,43 @@ def measure_in_process(args) -> dict:
     return {"steps_per_s": frames * args.batches / wall, "wall_s": wall}
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python bench/ray_collection.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--task", default="FetchPickAndPlace-v4", help="Fetch task (default FetchPickAndPlace-v4)")
-    parser.add_argument("--envs-per-worker", type=int, default=2, help="env copies stepped in turn by each worker")
-    parser.add_argument("--episodes", type=int, default=5, help="episodes per env copy per batch (default 5)")
-    parser.add_argument("--batches", type=int, default=20, help="timed batches per measurement (default 20)")
-    parser.add_argument("--rounds", type=int, default=3, help="rounds of (1 worker, 2 workers) in alternating order")
-    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256, 256], help="actor widths (default 3x256)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--no-weight-sync", dest="weight_sync", action="store_false",
-                        help="do not send the weights after each batch")
-    parser.add_argument("--in-process", action="store_true", help="also time the in-process Collector (no Ray)")
-    args = parser.parse_args(argv)
+@dataclasses.dataclass
+class Args:
+    """The command line of ``bench/ray_collection.py``."""
+
+    task: str = "FetchPickAndPlace-v4"
+    """Fetch task"""
+    envs_per_worker: int = 2
+    """env copies stepped in turn by each worker"""
+    episodes: int = 5
+    """episodes per env copy per batch"""
+    batches: int = 20
+    """timed batches per measurement"""
+    rounds: int = 3
+    """rounds of (1 worker, 2 workers) in alternating order"""
+    hidden: list[int] = dataclasses.field(default_factory=lambda: [256, 256, 256])
+    """actor widths"""
+    seed: int = 0
+    """seed of the envs and the exploration"""
+    no_weight_sync: bool = False
+    """do not send the weights after each batch"""
+    in_process: bool = False
+    """also time the in-process Collector (no Ray)"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``), checked: a bad value exits with status 2."""
+    prog = "python bench/ray_collection.py"
+    args = tyro.cli(Args, args=argv, prog=prog, description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
     for name in ("envs_per_worker", "episodes", "batches", "rounds"):
         if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+            print(f"{prog}: error: --{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}", file=sys.stderr)
+            raise SystemExit(2)
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = cli(argv)
 
     import ray
 
@@ -135,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     counts = (1, 2)
     print(f"{args.task}: {args.envs_per_worker} envs/worker, {args.episodes} episodes/env/batch, {args.batches} "
-          f"timed batches, {args.rounds} rounds, actor {args.hidden}, weight sync {'on' if args.weight_sync else 'off'}; "
+          f"timed batches, {args.rounds} rounds, actor {args.hidden}, weight sync {'off' if args.no_weight_sync else 'on'}; "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}", flush=True)
     ray.init(**ray_init_config(None, num_cpus=max(counts) + 1))  # one head for every measurement
     rates: dict[int, list[float]] = {w: [] for w in counts}
