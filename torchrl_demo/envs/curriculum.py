@@ -42,7 +42,8 @@ class ReverseCurriculum:
         window: outcomes per start that decide a move (>= 1).
         threshold: the fraction of successes in the window that moves the start, in ``(0, 1]``.
 
-    Example:
+    Examples:
+        >>> from torchrl_demo.envs import ReverseCurriculum
         >>> c = ReverseCurriculum(11, num_demos=2, step_size=5, window=2, threshold=1.0)
         >>> c.start.tolist()
         [5, 5]
@@ -156,7 +157,17 @@ def curriculum_outcomes(batch: TensorDictBase, done_key=("next", "done"),
     """``[(demo, step, success), ...]`` of the episodes of a collector batch ``[num_envs, L]`` that
     started from a demonstration state (their first step holds :data:`DEMO_SOURCE_KEY`), ordered
     as the env finished them: by the time step of their last step, then by copy; success is
-    ``is_success`` at that last step. Episodes that began before the batch are not in it."""
+    ``is_success`` at that last step. Episodes that began before the batch are not in it.
+
+    Args:
+        batch: a collector batch ``[num_envs, L]`` (or ``[L]``) of an env with a
+            :class:`~torchrl_demo.envs.DemoStateReset` that has a curriculum (it writes
+            :data:`DEMO_SOURCE_KEY`).
+        done_key, success_key: where episode ends and their success are read.
+
+    Returns:
+        The list of ``(demo, step, success)``; empty when the batch has no :data:`DEMO_SOURCE_KEY`.
+    """
     if DEMO_SOURCE_KEY not in batch.keys():
         return []
     if batch.ndim == 1:

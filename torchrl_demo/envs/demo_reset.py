@@ -56,7 +56,14 @@ class RestorableEnv(Protocol):
 
     The env's batch is its copies (batch size ``[n]``, or ``[]`` for one copy); a state is a float64
     vector of the env's own kind (a MuJoCo ``mj_getState`` vector for :class:`~torchrl_demo.envs.FetchEnv`),
-    as a demo set records it under ``sim_state``.
+    as a demo set records it under ``sim_state``. A protocol: nothing to construct; an env satisfies it by
+    having the three methods.
+
+    Examples:
+        >>> from torchrl_demo.envs import RestorableEnv
+        >>> from torchrl_demo.testing import PointGoalEnv
+        >>> isinstance(PointGoalEnv(), RestorableEnv)
+        True
     """
 
     def restore_copies(self, copies: Sequence[int], states: Sequence[np.ndarray], goals: Sequence[np.ndarray]) -> None:
@@ -100,6 +107,15 @@ class DemoStateReset(Transform):
         last: ``[(copy, episode, step), ...]`` of the latest reset's demo starts.
 
     Build it from a demo set directory with :meth:`from_demo_set`.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_demo.envs import DemoStateReset
+        >>> from torchrl_demo.testing import PointGoalEnv, collect_point_demos
+        >>> demos = collect_point_demos(PointGoalEnv(num_envs=4), seed=0, with_states=True)  # 4 episodes
+        >>> reset = DemoStateReset(demos["sim_state"], demos["next", "achieved_goal"][:, -1], p=1.0, task="PointGoal")
+        >>> TransformedEnv(PointGoalEnv(num_envs=2), reset).reset()["demo_start"].all()
+        tensor(True)
     """
 
     def __init__(self, states: torch.Tensor, final_goals: torch.Tensor, *, p: float, task: str, seed: int = 0,

@@ -1,11 +1,11 @@
 """TorchRL environments for the gymnasium-robotics Fetch tasks.
 
 :class:`FetchEnv` steps one or several gymnasium Fetch envs in-process and returns one
-TensorDict per step. It exists because ``SerialEnv(n, GymEnv(...))`` costs about 3 ms of
-TorchRL bookkeeping per sub-env step on our 2-core machines, i.e. more than the MuJoCo
-simulation itself (about 1-2 ms); a batched ``EnvBase`` pays that bookkeeping once per batch.
-For multi-process stepping, wrap unbatched copies in ``ParallelEnv`` (``make_fetch_env(...,
-parallel=True)``) or give them to a multi-worker collector.
+TensorDict per step: a batched ``EnvBase`` pays TorchRL's per-step bookkeeping once per batch, where
+``SerialEnv(n, GymEnv(...))`` pays it per sub-env, more than the simulation itself
+(docs/performance.md, "The batched in-process FetchEnv"). For multi-process stepping, wrap
+unbatched copies in ``ParallelEnv`` (``make_fetch_env(..., parallel=True)``) or give them to a
+multi-worker collector.
 
 Besides gymnasium-robotics' tasks (:data:`FETCH_TASKS`) it runs the block-stacking tasks
 (:data:`~torchrl_demo.envs.stack_layout.STACK_TASKS`, ``FetchStack{N}-v0`` /
@@ -43,7 +43,19 @@ _OBS_KEYS = ("observation", "achieved_goal", "desired_goal")
 def max_episode_steps(task: str) -> int:
     """The time limit of ``task``, the one rule the stacking tasks' registration, the presets and the
     recipe's check read: 50 on Fetch (gymnasium-robotics' registration), ``50 * (N - 1)`` for stacking
-    N > 1 blocks (one pick-and-place per 50 steps), 50 for N = 1."""
+    N > 1 blocks (one pick-and-place per 50 steps), 50 for N = 1.
+
+    Args:
+        task: one of :data:`FETCH_TASKS` or :data:`STACK_TASKS`.
+
+    Returns:
+        Steps per episode.
+
+    Examples:
+        >>> from torchrl_demo.envs import max_episode_steps
+        >>> max_episode_steps("FetchPush-v4"), max_episode_steps("FetchStack6-v0")
+        (50, 250)
+    """
     if task in STACK_TASKS:
         return 50 * max(parse_stack_task(task)[0] - 1, 1)
     if task in FETCH_TASKS:
@@ -52,7 +64,11 @@ def max_episode_steps(task: str) -> int:
 
 
 def register_fetch_envs() -> None:
-    """Registers gymnasium-robotics' ids; every process that builds a Fetch env must call it."""
+    """Registers gymnasium-robotics' ids; every process that builds a Fetch env must call it.
+
+    It also installs :func:`~torchrl_demo.envs.mujoco_compat.apply_mujoco_compat` (a no-op on
+    mujoco < 3.12). Takes no arguments and returns None; calling it again does no harm.
+    """
     import gymnasium as gym
     import gymnasium_robotics
 
@@ -98,6 +114,7 @@ class FetchEnv(EnvBase):
         device: device of the returned tensors.
         render_mode: gymnasium render mode of the copies (``"rgb_array"`` for videos; needs
             ``MUJOCO_GL=egl`` or ``osmesa`` without a display).
+        seeds: one seed per copy, used at its next reset (:meth:`seed_copies`); None: unseeded.
 
     Entries (float32; also under ``"next"``): ``observation``, ``achieved_goal``,
     ``desired_goal``, ``is_success`` (``info["is_success"]``); ``reward`` ``[..., 1]``;
@@ -107,6 +124,13 @@ class FetchEnv(EnvBase):
     copy a seed of its own (independent streams, e.g. from :class:`~torchrl_demo.trainers.SeedTree`), as does
     ``seeds=[...]`` at construction. ``gym_envs`` gives the underlying gymnasium envs (``.unwrapped`` for
     ``compute_reward`` and the MuJoCo model/data).
+
+    Examples:
+        >>> from torchrl_demo.envs import FetchEnv  # needs MuJoCo and gymnasium-robotics
+        >>> env = FetchEnv("FetchPush-v4", num_envs=2, seeds=[0, 1])
+        >>> env.rollout(3)["next", "observation"].shape
+        torch.Size([2, 3, 25])
+        >>> env.close()
     """
 
     def __init__(
@@ -281,6 +305,10 @@ def make_fetch_env(
         demo_reset: a :class:`~torchrl_demo.envs.DemoStateReset` (resets to demonstration states,
             for training envs only): on the in-process env, or a copy with its own random stream
             (:meth:`~torchrl_demo.envs.DemoStateReset.for_worker`) on each worker's env.
+
+    Returns:
+        A :class:`FetchEnv` with batch size ``[num_envs]`` (in a ``TransformedEnv`` with ``demo_reset``), or
+        a ``ParallelEnv`` of ``num_envs`` unbatched ones with ``parallel=True``.
     """
     _check_task(task)
     if num_envs < 1:
@@ -324,8 +352,15 @@ def _worker_env(task, *, device="cpu", seeds=None, demo_reset=None) -> EnvBase:
 def fetch_reward_fn(task: str) -> SparseGoalReward | StackReward:
     """The goal reward of a task, equal to its env's ``compute_reward``: :class:`SparseGoalReward`
     for gymnasium-robotics' tasks (threshold from the env: 5 cm), :class:`StackReward` (block
-    count, threshold and sparse/step kind from the env) for the stacking tasks. ``task``: an id or
-    the ``gymnasium.EnvSpec`` of one."""
+    count, threshold and sparse/step kind from the env) for the stacking tasks.
+
+    Args:
+        task: an id of :data:`FETCH_TASKS` or :data:`STACK_TASKS`, or the ``gymnasium.EnvSpec`` of one.
+
+    Returns:
+        The reward function (it builds the env once to read its settings). Raises ``ValueError`` for a
+        Fetch env with a dense reward.
+    """
     task = _check_task(task)  # the id, also for an EnvSpec
     import gymnasium as gym
 

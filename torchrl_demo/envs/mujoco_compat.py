@@ -7,11 +7,9 @@ where ``joint_type = model.jnt_type[i]`` is a ``numpy.int32``. mujoco 3.12 moved
 bindings to pybind11 3, whose enums compare unequal to numpy integers when the enum is on the
 left (``mjJNT_HINGE == np.int32(3)`` is ``False``; ``np.int32(3) == mjJNT_HINGE`` is still
 ``True``). ``x in (a, b)`` evaluates ``a == x``, so the assertion fails for every hinge and slide
-joint, and every Fetch env raises ``AssertionError`` in ``_env_setup`` at construction. Measured
-here with mujoco 4.0.0; mujoco 3.3.7 to 3.11.0 are unaffected. The same asymmetry is described in
-google-deepmind/mujoco_warp PR #1630, amazon-far/holosoma PR #198 and strands-labs/robots PR
-#2528; the project's design notes record the upstream gymnasium-robotics fix as PR #330, merged
-but not released in 1.4.2. Nothing else on the Fetch path compares an enum that way (its other
+joint, and every Fetch env raises ``AssertionError`` in ``_env_setup`` at construction; mujoco
+3.3.7 to 3.11.0 are unaffected, and the upstream fix is not in gymnasium-robotics 1.4.2
+(docs/performance.md, "mujoco 4"). Nothing else on the Fetch path compares an enum that way (its other
 comparisons put the numpy value on the left), and our own code (``envs/stack.py``,
 :mod:`~torchrl_demo.envs.sim_state`, ``demos/``) needs no change: the integration state that
 :mod:`~torchrl_demo.envs.sim_state` records has the same size and layout on 3.11 and 4.0 for
@@ -76,7 +74,19 @@ _GET_QVEL_WIDTH = {_FREE: 6, _BALL: 4, _SLIDE: 1, _HINGE: 1}  # 1.4.2 reads 4 fo
 
 
 class MujocoCompatError(RuntimeError):
-    """gymnasium-robotics' joint helpers fail on this mujoco and the shim does not know that release."""
+    """gymnasium-robotics' joint helpers fail on this mujoco and the shim does not know that release.
+
+    Args:
+        *args: as ``RuntimeError``: the message, naming both versions and the fixes.
+
+    Examples:
+        >>> from torchrl_demo.envs.mujoco_compat import MujocoCompatError, compat_plan
+        >>> try:
+        ...     compat_plan("4.0.0", "1.9.0", lambda: False)
+        ... except MujocoCompatError:
+        ...     print("unknown release")
+        unknown release
+    """
 
 
 def _version(text: str) -> tuple[int, int]:
@@ -103,28 +113,56 @@ def _check_value(name: str, value, ndim: int) -> np.ndarray:
 
 
 def set_joint_qpos(model, data, name, value):
-    """gymnasium-robotics 1.4.2 ``mujoco_utils.set_joint_qpos``, joint type compared as an int."""
+    """gymnasium-robotics 1.4.2 ``mujoco_utils.set_joint_qpos``, joint type compared as an int.
+
+    Args:
+        model, data: the ``mujoco.MjModel`` and its ``mujoco.MjData``.
+        name: the joint's name (``AssertionError`` if the model has none of that name).
+        value: the joint's ``qpos`` entries (``AssertionError`` for a wrong shape).
+    """
     joint_id, ndim = _joint(model, name, _QPOS_WIDTH)
     start = model.jnt_qposadr[joint_id]
     data.qpos[start : start + ndim] = _check_value(name, value, ndim)
 
 
 def set_joint_qvel(model, data, name, value):
-    """gymnasium-robotics 1.4.2 ``mujoco_utils.set_joint_qvel``, joint type compared as an int."""
+    """gymnasium-robotics 1.4.2 ``mujoco_utils.set_joint_qvel``, joint type compared as an int.
+
+    Args:
+        model, data: the ``mujoco.MjModel`` and its ``mujoco.MjData``.
+        name: the joint's name (``AssertionError`` if the model has none of that name).
+        value: the joint's ``qvel`` entries (``AssertionError`` for a wrong shape).
+    """
     joint_id, ndim = _joint(model, name, _SET_QVEL_WIDTH)
     start = model.jnt_dofadr[joint_id]
     data.qvel[start : start + ndim] = _check_value(name, value, ndim)
 
 
 def get_joint_qpos(model, data, name):
-    """gymnasium-robotics 1.4.2 ``mujoco_utils.get_joint_qpos`` (a copy), joint type compared as an int."""
+    """gymnasium-robotics 1.4.2 ``mujoco_utils.get_joint_qpos`` (a copy), joint type compared as an int.
+
+    Args:
+        model, data: the ``mujoco.MjModel`` and its ``mujoco.MjData``.
+        name: the joint's name (``AssertionError`` if the model has none of that name).
+
+    Returns:
+        A copy of the joint's ``qpos`` entries.
+    """
     joint_id, ndim = _joint(model, name, _QPOS_WIDTH)
     start = model.jnt_qposadr[joint_id]
     return data.qpos[start : start + ndim].copy()
 
 
 def get_joint_qvel(model, data, name):
-    """gymnasium-robotics 1.4.2 ``mujoco_utils.get_joint_qvel`` (a copy), joint type compared as an int."""
+    """gymnasium-robotics 1.4.2 ``mujoco_utils.get_joint_qvel`` (a copy), joint type compared as an int.
+
+    Args:
+        model, data: the ``mujoco.MjModel`` and its ``mujoco.MjData``.
+        name: the joint's name (``AssertionError`` if the model has none of that name).
+
+    Returns:
+        A copy of the joint's ``qvel`` entries.
+    """
     joint_id, ndim = _joint(model, name, _GET_QVEL_WIDTH)
     start = model.jnt_dofadr[joint_id]
     return data.qvel[start : start + ndim].copy()
@@ -154,8 +192,22 @@ def _upstream_handles_hinge(utils) -> bool:
 
 def compat_plan(mujoco_version: str, robotics_version: str, upstream_handles_hinge) -> str:
     """What :func:`apply_mujoco_compat` does for these versions: ``"none"`` or ``"patch"``, or
-    :class:`MujocoCompatError`. ``upstream_handles_hinge()`` is asked only for an unknown
-    gymnasium-robotics on an affected mujoco."""
+    :class:`MujocoCompatError`.
+
+    Args:
+        mujoco_version: e.g. ``mujoco.__version__``.
+        robotics_version: e.g. ``gymnasium_robotics.__version__``.
+        upstream_handles_hinge: a callable, asked only for an unknown gymnasium-robotics on an affected
+            mujoco: whether that release's own helpers read a hinge joint.
+
+    Returns:
+        ``"none"`` or ``"patch"``.
+
+    Examples:
+        >>> from torchrl_demo.envs.mujoco_compat import compat_plan
+        >>> compat_plan("3.11.0", "1.4.2", None), compat_plan("4.0.0", "1.4.2", None)
+        ('none', 'patch')
+    """
     if _version(mujoco_version) < FIRST_BROKEN_MUJOCO:
         return "none"
     if robotics_version in KNOWN_GYMNASIUM_ROBOTICS:
@@ -175,8 +227,11 @@ def compat_plan(mujoco_version: str, robotics_version: str, upstream_handles_hin
 def apply_mujoco_compat() -> bool:
     """Makes gymnasium-robotics' Fetch envs work on this mujoco (see the module docstring).
 
-    Returns whether the replacements are installed (``False`` where none is needed). Idempotent.
-    Raises :class:`MujocoCompatError` for an unknown gymnasium-robotics release that fails here.
+    Idempotent. Raises :class:`MujocoCompatError` for an unknown gymnasium-robotics release that fails
+    here.
+
+    Returns:
+        Whether the replacements are installed (``False`` where none is needed).
     """
     import gymnasium_robotics
     from gymnasium_robotics.utils import mujoco_utils

@@ -30,6 +30,12 @@ class SparseGoalReward:
 
     ``reward_range = (-1.0, 0.0)``: the smallest and largest reward it can return; losses derive
     their target clipping from it (``[r_min / (1 - gamma), r_max / (1 - gamma)]``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.envs import SparseGoalReward
+        >>> SparseGoalReward(0.05)(torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]), torch.zeros(2, 3))
+        tensor([-0., -1.])
     """
 
     reward_range: tuple[float, float] = (-1.0, 0.0)
@@ -69,6 +75,14 @@ class StackReward:
     float32 tensor ``[...]``. ``reward_range`` is ``(0.0, 1.0)`` (sparse) or ``(-1.0, N - 1.0)``
     (step). Note the strict ``<`` (Fetch's ``is_success``), where :class:`SparseGoalReward`
     counts a distance equal to the threshold as reached (Fetch's ``compute_reward``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.envs import StackReward
+        >>> goal = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.1])  # a tower of A, B, C
+        >>> achieved = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.2, 0.0, 0.0])  # C still on the table
+        >>> StackReward(3)(achieved, goal), StackReward(3, kind="step")(achieved, goal)
+        (tensor(0.), tensor(1.))
     """
 
     def __init__(self, n_blocks: int, threshold: float = 0.05, kind: str = "sparse"):

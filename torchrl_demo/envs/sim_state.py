@@ -25,12 +25,26 @@ def _unwrapped(env):
 
 
 def sim_state_size(env) -> int:
-    """Length of the state vector of ``env``'s MuJoCo model."""
+    """Length of the state vector of ``env``'s MuJoCo model.
+
+    Args:
+        env: a gymnasium-robotics MuJoCo Fetch env (or a wrapper of one).
+
+    Returns:
+        ``mj_stateSize`` of the integration state.
+    """
     return int(mujoco.mj_stateSize(_unwrapped(env).model, STATE_SPEC))
 
 
 def get_sim_state(env) -> np.ndarray:
-    """The full integration state of ``env`` (float64 vector of :func:`sim_state_size`)."""
+    """The full integration state of ``env`` (float64 vector of :func:`sim_state_size`).
+
+    Args:
+        env: a gymnasium-robotics MuJoCo Fetch env (or a wrapper of one).
+
+    Returns:
+        A new float64 numpy array.
+    """
     u = _unwrapped(env)
     state = np.empty(sim_state_size(u), dtype=np.float64)
     mujoco.mj_getState(u.model, u.data, state, STATE_SPEC)
@@ -45,6 +59,14 @@ def set_sim_state(env, state: np.ndarray, goal: np.ndarray) -> dict:
     ``desired_goal`` shape, or non-finite entries raise ``ValueError`` before MuJoCo sees them. The env's time limit
     counter is not touched: callers that start an
     episode from this state reset it themselves.
+
+    Args:
+        env: a gymnasium-robotics MuJoCo Fetch env (or a wrapper of one).
+        state: a vector of :func:`get_sim_state` for this model.
+        goal: the desired goal to set, of the env's ``desired_goal`` shape.
+
+    Returns:
+        The env's observation dict (``observation``, ``achieved_goal``, ``desired_goal``) of the restored state.
     """
     u = _unwrapped(env)
     state = np.asarray(state, dtype=np.float64)

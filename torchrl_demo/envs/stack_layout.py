@@ -82,7 +82,15 @@ def _check_n_blocks(n_blocks, where: str) -> int:
 
 
 def stack_task_id(n_blocks: int, reward_type: str = "sparse") -> str:
-    """``FetchStack{N}-v0`` (sparse reward) or ``FetchStack{N}Step-v0`` (step reward)."""
+    """``FetchStack{N}-v0`` (sparse reward) or ``FetchStack{N}Step-v0`` (step reward).
+
+    Args:
+        n_blocks: ``N``, 1..6.
+        reward_type: ``"sparse"`` or ``"step"`` (:data:`STACK_REWARD_TYPES`).
+
+    Returns:
+        The gymnasium id, e.g. ``stack_task_id(3, "step") == "FetchStack3Step-v0"``.
+    """
     _check_n_blocks(n_blocks, "stack_task_id")
     if reward_type not in STACK_REWARD_TYPES:
         raise ValueError(f"stack_task_id: reward_type must be one of {STACK_REWARD_TYPES}, got {reward_type!r}.")
@@ -95,7 +103,14 @@ _PARSED = {stack_task_id(n, kind): (n, kind) for n in range(1, MAX_STACK_BLOCKS 
 
 
 def parse_stack_task(task: str) -> tuple[int, str]:
-    """``(n_blocks, reward_type)`` of a stacking id; ``ValueError`` for anything else."""
+    """``(n_blocks, reward_type)`` of a stacking id; ``ValueError`` for anything else.
+
+    Args:
+        task: a stacking id (:data:`STACK_TASKS`).
+
+    Returns:
+        ``(n_blocks, reward_type)``, e.g. ``(3, "step")`` for ``"FetchStack3Step-v0"``.
+    """
     try:
         return _PARSED[task]
     except (KeyError, TypeError):
@@ -105,7 +120,14 @@ def parse_stack_task(task: str) -> tuple[int, str]:
 def same_world(task_a: str, task_b: str) -> bool:
     """Whether two task ids simulate the same world: equal ids, or stacking ids with the same block
     count (``FetchStack4-v0`` and ``FetchStack4Step-v0`` differ only in the reward, which HER
-    recomputes for every sampled row): their demonstrations and simulator states are interchangeable."""
+    recomputes for every sampled row): their demonstrations and simulator states are interchangeable.
+
+    Args:
+        task_a, task_b: task ids.
+
+    Returns:
+        True or False.
+    """
     if task_a == task_b:
         return True
     if task_a in _PARSED and task_b in _PARSED:
@@ -114,19 +136,41 @@ def same_world(task_a: str, task_b: str) -> bool:
 
 
 def stack_obs_dim(n_blocks: int) -> int:
-    """Observation length for ``n_blocks`` blocks: ``10 + 15 * n_blocks``."""
+    """Observation length for ``n_blocks`` blocks: ``10 + 15 * n_blocks``.
+
+    Args:
+        n_blocks: ``N``, 1..6.
+
+    Returns:
+        The number of observation entries.
+    """
     return STACK_GRIPPER_DIM + STACK_BLOCK_DIM * _check_n_blocks(n_blocks, "stack_obs_dim")
 
 
 def stack_block_offset(k: int, n_blocks: int) -> int:
-    """Index in the observation where block ``k``'s slot (0 = A) starts."""
+    """Index in the observation where block ``k``'s slot (0 = A) starts.
+
+    Args:
+        k: the block, ``0 .. n_blocks - 1`` (0 = A).
+        n_blocks: ``N``, 1..6.
+
+    Returns:
+        ``10 + 15 * k``.
+    """
     if not 0 <= k < _check_n_blocks(n_blocks, "stack_block_offset"):
         raise ValueError(f"stack_block_offset: block index must be in 0..{n_blocks - 1}, got {k!r}.")
     return STACK_GRIPPER_DIM + STACK_BLOCK_DIM * k
 
 
 def stack_n_blocks(obs_dim: int) -> int:
-    """The block count whose observation has ``obs_dim`` entries; ``ValueError`` if there is none."""
+    """The block count whose observation has ``obs_dim`` entries; ``ValueError`` if there is none.
+
+    Args:
+        obs_dim: the observation's length.
+
+    Returns:
+        ``N`` with ``10 + 15 N == obs_dim``.
+    """
     n, rest = divmod(int(obs_dim) - STACK_GRIPPER_DIM, STACK_BLOCK_DIM)
     if rest or not 1 <= n <= MAX_STACK_BLOCKS:
         valid = [stack_obs_dim(k) for k in range(1, MAX_STACK_BLOCKS + 1)]
@@ -136,7 +180,15 @@ def stack_n_blocks(obs_dim: int) -> int:
 
 def split_stack_observation(obs, n_blocks: int):
     """Splits ``obs [..., 10 + 15 N]`` (torch tensor or numpy array) into its gripper part
-    ``[..., 10]`` and its block slots ``[..., N, 15]`` (views where the input allows)."""
+    ``[..., 10]`` and its block slots ``[..., N, 15]`` (views where the input allows).
+
+    Args:
+        obs: the observation, ``[..., 10 + 15 N]``.
+        n_blocks: ``N``.
+
+    Returns:
+        ``(gripper [..., 10], blocks [..., N, 15])``.
+    """
     expected = stack_obs_dim(n_blocks)
     if obs.shape[-1] != expected:
         raise ValueError(
@@ -148,7 +200,15 @@ def split_stack_observation(obs, n_blocks: int):
 
 
 def split_stack_goal(goal, n_blocks: int):
-    """``achieved_goal`` / ``desired_goal`` ``[..., 3 N]`` as ``[..., N, 3]`` (block A first)."""
+    """``achieved_goal`` / ``desired_goal`` ``[..., 3 N]`` as ``[..., N, 3]`` (block A first).
+
+    Args:
+        goal: ``[..., 3 N]`` (torch tensor or numpy array).
+        n_blocks: ``N``.
+
+    Returns:
+        ``goal`` reshaped to ``[..., N, 3]``.
+    """
     _check_n_blocks(n_blocks, "split_stack_goal")
     if goal.shape[-1] != 3 * n_blocks:
         raise ValueError(
