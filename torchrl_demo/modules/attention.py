@@ -46,6 +46,14 @@ class BlockAttentionNet(nn.Module):
     Keyword Args:
         query_hidden: hidden widths of the query network (the paper: 3 x 128).
         hidden: hidden widths of the policy network after the attention (the paper: 5 x 256).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.modules import BlockAttentionNet
+        >>> net = BlockAttentionNet(4, 4)  # 4 blocks: 70 observation + 12 goal entries, 4 actions
+        >>> x = torch.zeros(3, 82)
+        >>> net(x).shape, net.attention(x).shape  # actions, weights over the blocks
+        (torch.Size([3, 4]), torch.Size([3, 4]))
     """
 
     def __init__(

@@ -34,6 +34,14 @@ class GoalExploration(TensorDictModuleBase):
         action_key: the action entry.
         generator: the ``torch.Generator`` of the noise and random actions (a run's own stream,
             :meth:`~torchrl_demo.trainers.SeedTree.generator`); None: torch's global generator.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_demo.modules import GoalExploration
+        >>> explore = GoalExploration(-torch.ones(2), torch.ones(2), noise="uniform", noise_scale=0.1, random_eps=0.0)
+        >>> explore(TensorDict(action=torch.zeros(1000, 2))).get("action").abs().max() <= 0.1
+        tensor(True)
     """
 
     def __init__(
@@ -68,7 +76,7 @@ class GoalExploration(TensorDictModuleBase):
         # The generator travels as its state in plain bytes: a worker process (TorchRL's multiprocess
         # collectors, spawn) continues the same stream. Pickled as a torch.Generator, its state tensor goes
         # through torch's shared-memory file descriptors, which fail on some machines ("unable to resize
-        # file ... Invalid argument", measured on the project's CPU machines) and kill the worker at start.
+        # file ... Invalid argument") and kill the worker at start.
         state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
         state = dict(state)
         g = state.get("generator")

@@ -10,9 +10,20 @@ __all__ = ["mlp"]
 
 
 def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], *, layer_norm: bool = False) -> nn.Sequential:
-    """``Linear-ReLU`` blocks of widths ``hidden`` followed by a linear output layer;
-    ``layer_norm=True``: ``Linear-LayerNorm-ReLU`` blocks (RLPD's and RFCL's critics, against value
-    over-estimation on actions away from the data)."""
+    """``Linear-ReLU`` blocks of widths ``hidden`` followed by a linear output layer.
+
+    Args:
+        in_dim: input size.
+        out_dim: output size.
+        hidden: widths of the hidden layers.
+
+    Keyword Args:
+        layer_norm: ``Linear-LayerNorm-ReLU`` blocks (RLPD's and RFCL's critics, against value
+            over-estimation on actions away from the data).
+
+    Returns:
+        An ``nn.Sequential``.
+    """
     layers: list[nn.Module] = []
     for width in hidden:
         layers += [nn.Linear(in_dim, width), *([nn.LayerNorm(width)] if layer_norm else []), nn.ReLU()]

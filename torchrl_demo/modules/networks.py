@@ -19,7 +19,12 @@ class QEnsemble(nn.Module):
     """Independent Q-networks on the same input, their outputs side by side: ``[..., len(nets)]``
     (two for clipped double Q: :class:`~torchrl_demo.objectives.GoalDDPGLoss` takes the minimum).
 
-    Example:
+    Args:
+        nets: two or more modules ``[..., in] -> [..., 1]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.modules import QEnsemble, mlp
         >>> q = QEnsemble([mlp(5, 1, (8,)), mlp(5, 1, (8,))])
         >>> q(torch.zeros(3, 5)).shape
         torch.Size([3, 2])
@@ -49,7 +54,20 @@ class GoalActor(nn.Module):
     """``pi(s, g) = center + half_range * tanh(net([norm_o(s), norm_g(g)]))``.
 
     The normalisers are submodules (saved with the actor) and are shared, by reference, with the
-    critic and the target networks built by :meth:`target_copy`.
+    critic and the target networks built by :meth:`target_copy`. :func:`make_actor_critic` builds it.
+
+    Args:
+        net: ``[..., obs_dim + goal_dim] -> [..., action_dim]`` (an :func:`mlp` or a
+            :class:`~torchrl_demo.modules.BlockAttentionNet`).
+        obs_norm, goal_norm: :class:`RunningNormalizer` of the observation and of the goal.
+        scale: the action bounds' centre and half-range (buffers ``center``, ``half_range``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.modules import make_actor_critic
+        >>> _, actor, _ = make_actor_critic(4, 2, -torch.ones(2), torch.ones(2), hidden=(8,))
+        >>> actor(torch.zeros(3, 4), torch.zeros(3, 2)).shape
+        torch.Size([3, 2])
     """
 
     def __init__(self, net: nn.Module, obs_norm: RunningNormalizer, goal_norm: RunningNormalizer, scale: _ActionScale):
@@ -68,7 +86,24 @@ class GoalActor(nn.Module):
 
 class GoalCritic(nn.Module):
     """``Q(s, g, a) = net([norm_o(s), norm_g(g), (a - center) / half_range])``, shape ``[..., 1]``
-    (``[..., n]`` when ``net`` is a :class:`QEnsemble` of n networks)."""
+    (``[..., n]`` when ``net`` is a :class:`QEnsemble` of n networks).
+
+    Under ``torch.autocast`` the output layer of each network runs in float32, so Q values are float32.
+    :func:`make_actor_critic` builds it.
+
+    Args:
+        net: ``[..., obs_dim + goal_dim + action_dim] -> [..., 1]`` (an :func:`mlp`), or a
+            :class:`QEnsemble` of such networks.
+        obs_norm, goal_norm: the actor's normalisers (shared).
+        scale: the actor's action scale (shared).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.modules import make_actor_critic
+        >>> _, _, critic = make_actor_critic(4, 2, -torch.ones(2), torch.ones(2), hidden=(8,), critics=2)
+        >>> critic(torch.zeros(3, 4), torch.zeros(3, 2), torch.zeros(3, 2)).shape
+        torch.Size([3, 2])
+    """
 
     def __init__(self, net: nn.Module, obs_norm: RunningNormalizer, goal_norm: RunningNormalizer, scale: _ActionScale):
         super().__init__()
@@ -130,12 +165,23 @@ def make_actor_critic(
     only). Either way the actor is a :class:`GoalActor` (normalisers, ``tanh`` and action scale,
     target copies, checkpoints, BC: all the same).
 
-    ``critics=2``: the critic is a :class:`QEnsemble` of two MLPs (clipped double Q, as TD3);
-    ``critic_layer_norm``: LayerNorm in the critic's hidden layers (:func:`mlp`).
+    Args:
+        obs_dim, goal_dim: sizes of the observation and of the desired goal.
+        action_low, action_high: the action bounds (``env.action_spec.space.low/high``).
 
-    Returns ``(policy, actor, critic)``: ``policy`` is the actor as a ``TensorDictModule``
-    (``[observation, desired_goal] -> action``) for envs and collectors; ``actor``/``critic`` are
-    the plain modules used by :class:`~torchrl_demo.objectives.GoalDDPGLoss`.
+    Keyword Args:
+        hidden: hidden widths of the MLPs.
+        norm_eps, norm_clip: the normalisers' ``eps`` and ``clip`` (:class:`RunningNormalizer`).
+        actor: ``"mlp"`` or ``"attention"``.
+        n_blocks: the stacking task's block count (``actor="attention"`` only).
+        critics: 1, or 2 for a :class:`QEnsemble` of two MLPs (clipped double Q, as TD3).
+        critic_layer_norm: LayerNorm in the critic's hidden layers (:func:`mlp`).
+        observation_key, goal_key, action_key: the keys of ``policy``.
+
+    Returns:
+        ``(policy, actor, critic)``: ``policy`` is the actor as a ``TensorDictModule``
+        (``[observation, desired_goal] -> action``) for envs and collectors; ``actor``/``critic`` are
+        the plain modules used by :class:`~torchrl_demo.objectives.GoalDDPGLoss`.
     """
     action_low = torch.as_tensor(action_low, dtype=torch.float32)
     action_dim = action_low.numel()

@@ -18,10 +18,21 @@ class RunningNormalizer(nn.Module):
 
     Args:
         size: feature dimension.
+
+    Keyword Args:
         eps: lower bound on the std (baselines: 0.01).
         clip: range of the normalised output (baselines: 5).
         clip_input: inputs are clipped to ``±clip_input`` before use and before updates
             (baselines' ``clip_obs = 200``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.modules import RunningNormalizer
+        >>> norm = RunningNormalizer(2)
+        >>> norm.update(torch.tensor([[1.0, 10.0], [3.0, 10.0]]))
+        >>> norm(torch.tensor([[2.0, 10.0], [3.0, 11.0]]))  # second std floored at eps, output clipped to 5
+        tensor([[0., 0.],
+                [1., 5.]])
     """
 
     def __init__(self, size: int, *, eps: float = 0.01, clip: float = 5.0, clip_input: float = 200.0):
