@@ -26,7 +26,22 @@ Reduction = Literal["sum", "mean"]
 def q_filter(q_demo_action: torch.Tensor, q_policy_action: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
     """``1[Q(s, a_demo) + margin > Q(s, pi(s))]`` per row (bool, no gradient): clone the demonstrator
     only where the critic rates its action above the actor's (paper, eq. "Q-Filter"; ``margin=0``);
-    a ``margin > 0`` also clones where the actor's value exceeds the demonstrator's by less than it."""
+    a ``margin > 0`` also clones where the actor's value exceeds the demonstrator's by less than it.
+
+    Args:
+        q_demo_action: ``Q(s, a_demo)``, ``[B]`` or ``[B, ...]``.
+        q_policy_action: ``Q(s, pi(s))``, the same shape.
+        margin: >= 0.
+
+    Returns:
+        A bool tensor ``[B]`` (a row of several values is kept if any of them passes).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.objectives import q_filter
+        >>> q_filter(torch.tensor([[-3.0], [-5.0]]), torch.tensor([[-4.0], [-4.0]]))
+        tensor([ True, False])
+    """
     if q_demo_action.shape != q_policy_action.shape:
         raise ValueError(
             f"q_filter: Q(s, a) and Q(s, pi(s)) must have the same shape, got {tuple(q_demo_action.shape)} "
@@ -51,7 +66,16 @@ def _squared_error(policy_action: torch.Tensor, demo_action: torch.Tensor) -> to
 
 def bc_loss(policy_action: torch.Tensor, demo_action: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """``sum_i ||pi(s_i) - a_i||^2 * mask_i`` over the rows (a sum, as in the paper and baselines;
-    weight it with ``1 / N_D`` to get a per-demo mean)."""
+    weight it with ``1 / N_D`` to get a per-demo mean).
+
+    Args:
+        policy_action: ``pi(s_i)``, ``[B, ...]``.
+        demo_action: ``a_i``, the same shape.
+        mask: ``[B]`` (bool or float) rows to count; None: every row.
+
+    Returns:
+        A scalar tensor, with gradient to ``policy_action``.
+    """
     per_row = _squared_error(policy_action, demo_action)
     if mask is not None:
         per_row = per_row * mask.to(per_row.dtype)
@@ -91,10 +115,22 @@ def q_filtered_bc(
     ``lambda_bc=None`` (default) normalises per demo row once: ``1 / N_D`` (N_D = the demo rows
     given, the paper's weight) for the sum; 1 for the mean, which is already per row.
 
-    Returns ``loss_bc`` (with gradient to ``policy_action`` only) and, detached, ``bc_accept``
-    (fraction of demo rows the filter accepts; 1 without filter), ``bc_error`` (mean squared
-    action error over all demo rows) and ``q_demo_minus_pi`` (mean ``Q(s, a) - Q(s, pi(s))``;
-    only with Q values).
+    Args:
+        policy_action: ``pi(s_i)`` of the demo rows, ``[N_D, ...]``.
+        demo_action: their demonstrated actions, the same shape.
+        q_demo_action, q_policy_action: ``Q(s_i, a_i)`` and ``Q(s_i, pi(s_i))``; None without the filter.
+
+    Keyword Args:
+        lambda_bc: the weight (None: as above).
+        use_q_filter: apply the Q-filter (False: every demo row is cloned).
+        reduction: ``"sum"`` or ``"mean"``.
+        margin: the filter's margin.
+
+    Returns:
+        A dict: ``loss_bc`` (with gradient to ``policy_action`` only) and, detached, ``bc_accept``
+        (fraction of demo rows the filter accepts; 1 without filter), ``bc_error`` (mean squared
+        action error over all demo rows) and ``q_demo_minus_pi`` (mean ``Q(s, a) - Q(s, pi(s))``;
+        only with Q values).
     """
     if reduction not in ("sum", "mean"):
         raise ValueError(f"q_filtered_bc: reduction must be 'sum' or 'mean', got {reduction!r}.")
@@ -111,7 +147,7 @@ def q_filtered_bc(
     total = (per_row * keep.to(per_row.dtype)).sum()
     if lambda_bc is not None:
         weight = float(lambda_bc)
-    else:  # one per-row normalisation: the mean has it already (dividing again by N_D was a bug)
+    else:  # one per-row normalisation: the mean has it already, so no second division by N_D
         weight = 1.0 / max(n, 1) if reduction == "sum" else 1.0
     if reduction == "mean":
         total = total / keep.sum().clamp_min(1)
@@ -161,6 +197,19 @@ class QFilteredBCLoss(LossModule):
         q_reduce: how Q values of stacked critics are reduced: "min" or "first".
         value_params: the critic weights to evaluate ``value_network`` with (e.g. a TorchRL loss's
             ``qvalue_network_params``, stacked over critics); None: the module's own.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.modules import ValueOperator
+        >>> from torchrl_demo.modules import make_actor_critic
+        >>> from torchrl_demo.objectives import QFilteredBCLoss
+        >>> policy, _, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(8,))
+        >>> bc = QFilteredBCLoss(policy, ValueOperator(critic, in_keys=["observation", "desired_goal", "action"]))
+        >>> batch = TensorDict(observation=torch.randn(6, 3), desired_goal=torch.randn(6, 2), action=torch.rand(6, 2),
+        ...                    is_demo=torch.tensor([True, True, False, False, False, False]), batch_size=[6])
+        >>> bc(batch)["demo_rows"]  # the BC term counts the two demo rows only
+        tensor(2.)
     """
 
     @dataclass

@@ -39,6 +39,15 @@ class ActionL2Loss(LossModule):
     Keyword Args:
         low, high: the action bounds (tensors or numbers broadcastable to the action).
         weight: the penalty's weight (baselines: ``action_l2 = 1.0``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_demo.objectives import ActionL2Loss
+        >>> pi = TensorDictModule(torch.tanh, in_keys=["observation"], out_keys=["action"])  # pi = 0 here
+        >>> ActionL2Loss(pi, low=0.0, high=2.0)(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]))["loss_action_l2"]
+        tensor(1.)
     """
 
     @dataclass
@@ -94,6 +103,22 @@ class CombinedLoss(LossModule):
 
     Two losses writing the same entry, or a weight naming no ``loss_*`` entry of the output, is
     an error (nothing is silently overwritten or ignored).
+
+    Args:
+        losses: the ``LossModule`` s, run in order, each on its own shallow copy of the batch.
+
+    Keyword Args:
+        weights: ``{"loss_<name>": weight}`` (>= 0) for the terms to scale; the others keep weight 1.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_demo.objectives import ActionL2Loss, CombinedLoss
+        >>> pi = TensorDictModule(torch.tanh, in_keys=["observation"], out_keys=["action"])
+        >>> loss = CombinedLoss([ActionL2Loss(pi, low=0.0, high=2.0)], weights={"loss_action_l2": 1e-3})
+        >>> loss(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]))["loss_action_l2"]
+        tensor(0.0010)
     """
 
     def __init__(self, losses: Sequence[LossModule], *, weights: Mapping[str, float] | None = None):
@@ -140,7 +165,14 @@ def tie_target_buffers(loss: LossModule) -> LossModule:
     built. After this call a target buffer *is* its online buffer (shared storage: the updates
     of the normaliser are seen at once, as baselines' target networks share the normaliser).
     Call it once the loss is on its device (``.to()`` makes new buffer tensors, which unties
-    them) and before its first forward (the loss caches its target parameters). Returns ``loss``.
+    them) and before its first forward (the loss caches its target parameters).
+
+    Args:
+        loss: a TorchRL loss with ``target_<name>_params`` (e.g. ``DDPGLoss(..., delay_actor=True,
+            delay_value=True)``); ``ValueError`` if none of them holds a buffer.
+
+    Returns:
+        ``loss`` itself.
     """
     tied = 0
     for name, _ in list(loss.named_children()):
@@ -179,6 +211,15 @@ def torchrl_method_loss(
     Args:
         policy: the actor as a ``TensorDictModule`` writing ``action``.
         critic: a module ``(observation, desired_goal, action) -> Q``, wrapped in a ``ValueOperator``.
+
+    Keyword Args:
+        action_low, action_high: the action bounds of the penalty (:class:`ActionL2Loss`).
+        gamma: the discount of the TD(0) targets.
+        target_range: ``(lo, hi)`` the targets are clipped to (:func:`~torchrl_demo.objectives.value_bounds`).
+        lambda_rl: the weight of ``loss_actor`` and ``loss_action_l2``.
+        action_l2: the penalty's own weight.
+        tau: ``SoftUpdate``'s ``tau`` (baselines' polyak 0.95 is 0.05).
+        **bc_kwargs: go to :meth:`QFilteredBCLoss.from_loss_module` (``lambda_bc``, ``q_filter``, ...).
 
     Returns:
         ``(loss, ddpg, updater)``: the combined loss, its ``DDPGLoss`` and a ``SoftUpdate(ddpg, tau=tau)``.

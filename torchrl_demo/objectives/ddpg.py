@@ -55,14 +55,12 @@ class GoalDDPGLoss(LossModule):
     (``DDPGLoss(delay_actor=True, delay_value=True)`` + :class:`ClippedTD0Estimator` +
     :class:`ActionL2Loss` + :class:`QFilteredBCLoss` in a :class:`CombinedLoss`, ``SoftUpdate``;
     docs/guide.md) gives the same updates (``tests/objectives/test_torchrl_equivalence.py``) but
-    is slower: ``bench/loss_speed.py`` (1 torch thread, 256 agent + 128 demo rows, 3x256 MLPs,
-    both paths in alternating blocks of 40 updates) measured the composition 1.42x, 1.63x and
-    1.65x slower per update (49.6 vs 70.6, 71.9 vs 117.3 and 72.7 vs 120.1 ms, three runs on this
-    project's 2-core machine under load from other jobs), outside the 15 % the project accepts. The pieces cannot share
-    work: the action penalty and the BC term each run the actor again (TorchRL's actor loss does not
-    expose ``pi(s)``) and the Q-filter asks the critic through a parameter swap, where this class
-    computes ``pi(s)`` and ``Q(s, pi(s))`` once for the actor loss, the penalty, the filter and BC.
-    The loop is update-bound (DESIGN.md), so the recipe keeps this class.
+    is slower per update (docs/performance.md, "The loss: GoalDDPGLoss against the TorchRL
+    composition"). The pieces cannot share work: the action penalty and the BC term each run the
+    actor again (TorchRL's actor loss does not expose ``pi(s)``) and the Q-filter asks the critic
+    through a parameter swap, where this class computes ``pi(s)`` and ``Q(s, pi(s))`` once for the
+    actor loss, the penalty, the filter and BC.
+    Training is update-bound (docs/performance.md), so the recipe keeps this class.
 
     Args:
         actor: a :class:`~torchrl_demo.modules.GoalActor`.
@@ -80,6 +78,17 @@ class GoalDDPGLoss(LossModule):
         q_filter: clone only demo rows where ``Q(s, a) > Q(s, pi(s))``.
         q_filter_margin: clone where ``Q(s, a) + margin > Q(s, pi(s))`` (0: the paper's filter).
         bc_reduction: "sum" over the accepted demo rows (paper) or "mean" over them.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.modules import make_actor_critic
+        >>> from torchrl_demo.objectives import GoalDDPGLoss
+        >>> from torchrl_demo.testing import PointGoalEnv  # observation 3, goal 2, action 2 in [-1, 1]
+        >>> _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(8,))
+        >>> loss = GoalDDPGLoss(actor, critic, lambda_bc=0.0, target_range=(-10.0, 0.0))  # DDPG+HER, no BC
+        >>> out = loss(PointGoalEnv(num_envs=4).rollout(10, break_when_any_done=False).reshape(-1))
+        >>> sorted(key for key in out.keys() if key.startswith("loss_"))
+        ['loss_actor', 'loss_value']
     """
 
     @dataclass

@@ -22,6 +22,18 @@ def value_bounds(reward_range: tuple[float, float], gamma: float) -> tuple[float
     ``[-50, 50 (N - 1)]``. An episode may end (terminate) after a single reward, so a bound of the
     same sign as its reward is widened to that reward (``min(r_min, r_min / (1 - gamma))``,
     ``max(r_max, r_max / (1 - gamma))``); it changes nothing when ``r_min <= 0 <= r_max``.
+
+    Args:
+        reward_range: ``(r_min, r_max)``, finite, ``r_min <= r_max`` (a reward function's ``reward_range``).
+        gamma: the discount, in ``(0, 1)``.
+
+    Returns:
+        ``(lo, hi)`` as floats.
+
+    Examples:
+        >>> from torchrl_demo.objectives import value_bounds
+        >>> [round(b, 6) for b in value_bounds((-1.0, 0.0), 0.98)]  # sparse Fetch rewards: baselines' clip
+        [-50.0, 0.0]
     """
     try:
         r_min, r_max = (float(r) for r in reward_range)
@@ -65,6 +77,17 @@ class ClippedTD0Estimator(TD0Estimator):
     Keyword Args:
         target_range: ``(lo, hi)``; required (use TorchRL's ``TD0Estimator`` for no clipping).
         gamma, value_network, ...: as TorchRL's :class:`~torchrl.objectives.value.TD0Estimator`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_demo.objectives import ClippedTD0Estimator
+        >>> est = ClippedTD0Estimator(gamma=0.98, value_network=None, target_range=(-50.0, 0.0))
+        >>> td = TensorDict({"next": {"reward": -torch.ones(2, 1), "done": torch.zeros(2, 1, dtype=torch.bool),
+        ...                           "terminated": torch.zeros(2, 1, dtype=torch.bool)}}, batch_size=[2])
+        >>> est.value_estimate(td, next_value=torch.tensor([[-60.0], [10.0]]))  # -59.8 and 8.8, clipped
+        tensor([[-50.],
+                [  0.]])
     """
 
     @dataclass
