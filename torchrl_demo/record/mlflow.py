@@ -58,7 +58,14 @@ _BATCH = 200  # metrics per MLflow log_batch request (MLflow's limit is 1000)
 
 def git_commit(path: str | Path | None = None) -> str:
     """The commit of the git checkout holding ``path`` (default: the one this package is imported from),
-    ``+dirty`` with local changes to tracked files; ``"unknown"`` outside a checkout."""
+    ``+dirty`` with local changes to tracked files; ``"unknown"`` outside a checkout.
+
+    Args:
+        path: a directory inside the checkout; None: this package's.
+
+    Returns:
+        The commit's full hash (with ``+dirty``), or ``"unknown"``.
+    """
     root = Path(path) if path is not None else Path(__file__).resolve().parents[2]
     try:
         sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
@@ -74,7 +81,22 @@ def _now_ms() -> int:
 
 
 class LocalRun:
-    """The run directory: the source of truth of everything a run logged (see the module docstring)."""
+    """The run directory: the source of truth of everything a run logged (see the module docstring).
+
+    Build it with :meth:`create` (a new run directory) or :meth:`open` (an existing one).
+
+    Args:
+        run_dir: the run directory.
+        meta: the contents of its ``tracking.json``.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_demo.record import LocalRun
+        >>> run = LocalRun.create(tempfile.mkdtemp(), run_id="r1", experiment="demo", run_name=None, tracking_uri="sqlite:///mlflow.db")
+        >>> run.append_metrics(0, {"eval/success_rate": 0.5}, timestamp=0)
+        >>> LocalRun.open(run.dir).rows
+        [{'step': 0, 'timestamp': 0, 'eval/success_rate': 0.5}]
+    """
 
     META = "tracking.json"
     METRICS = "metrics.jsonl"
@@ -357,8 +379,16 @@ def upload(run_dir: str | Path, tracking_uri: str | None = None, *, probe_timeou
     """Uploads what the MLflow run of ``run_dir`` lacks to ``tracking_uri`` (default: the URI the run
     logged to), creating the MLflow run there if it has none. Raises if the store cannot be reached.
 
-    Returns ``{"run_id" (local), "mlflow_run_id", "tracking_uri", "params", "tags", "metric_values",
-    "artifacts", "missing_artifacts"}``, the counts being what was sent now (0 when already complete).
+    Args:
+        run_dir: a run directory written by :class:`MLflowLogger`.
+        tracking_uri: the MLflow store; None: the one the run logged to.
+
+    Keyword Args:
+        probe_timeout_s: how long an ``http(s)`` server may take to answer ``/health``.
+
+    Returns:
+        ``{"run_id" (local), "mlflow_run_id", "tracking_uri", "params", "tags", "metric_values",
+        "artifacts", "missing_artifacts"}``, the counts being what was sent now (0 when already complete).
     """
     local = LocalRun.open(run_dir)
     uri = tracking_uri or local.meta["tracking_uri"]
@@ -370,7 +400,15 @@ def upload(run_dir: str | Path, tracking_uri: str | None = None, *, probe_timeou
 
 def mlflow_run_id(run_dir: str | Path, tracking_uri: str) -> str | None:
     """The MLflow run id of ``run_dir`` on ``tracking_uri`` (None if it was never uploaded there). Equal to
-    the directory name for a run that reached its store at the start."""
+    the directory name for a run that reached its store at the start.
+
+    Args:
+        run_dir: a run directory written by :class:`MLflowLogger`.
+        tracking_uri: the MLflow store.
+
+    Returns:
+        The run id, or None.
+    """
     return LocalRun.open(run_dir).meta["mlflow_runs"].get(tracking_uri)
 
 
@@ -395,6 +433,16 @@ class MLflowLogger(Logger):
     ``self.experiment`` is the ``mlflow.MlflowClient``; ``online`` says whether the last upload worked.
     Metrics: :meth:`log_metrics` (one row per call and step; a ``(key, step)`` already logged is not
     logged again), :meth:`log_scalar`; a ``step`` of None means the key's last step + 1 (0 at first).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_demo.record import MLflowLogger
+        >>> d = tempfile.mkdtemp()
+        >>> logger = MLflowLogger("demo", f"sqlite:///{d}/mlflow.db", log_dir=d)
+        >>> logger.log_scalar("eval/success_rate", 0.5, step=0)
+        >>> logger.local_history()[0]["eval/success_rate"], logger.online
+        (0.5, True)
+        >>> logger.end()
     """
 
     def __init__(
