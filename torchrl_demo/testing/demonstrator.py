@@ -30,6 +30,13 @@ class PointGoalDemonstrator(TensorDictModuleBase):
     Keyword Args:
         noise_scale: std of the action noise (0: the exact expert).
         seed: seed of the noise generator.
+
+    Examples:
+        >>> from torchrl_demo.testing import PointGoalDemonstrator, PointGoalEnv
+        >>> env = PointGoalEnv(num_envs=3, max_steps=10, step_size=0.2)
+        >>> episodes = env.rollout(10, PointGoalDemonstrator(0.2), break_when_any_done=False)
+        >>> episodes["next", "is_success"][:, -1]
+        tensor([1., 1., 1.])
     """
 
     def __init__(self, step_size: float, *, noise_scale: float = 0.0, seed: int = 0):
@@ -62,6 +69,22 @@ def collect_point_demos(env: PointGoalEnv, *, seed: int, noise_scale: float = 0.
     :func:`~torchrl_demo.data.demos.save_demo_set` as it is; with ``with_states``, also the states
     to restore (``sim_state`` / ``sim_goal``, and under ``"next"``: the env's state is the position, float64),
     for :class:`~torchrl_demo.envs.DemoStateReset`.
+
+    Args:
+        env: the :class:`PointGoalEnv` to collect on (its batch size is the number of episodes).
+
+    Keyword Args:
+        seed: seeds the env and, with ``seed + 1``, the demonstrator's noise.
+        noise_scale: the demonstrator's action noise (:class:`PointGoalDemonstrator`).
+        with_states: also the states to restore.
+
+    Returns:
+        The episodes, ``[num_envs, max_steps]``.
+
+    Examples:
+        >>> from torchrl_demo.testing import PointGoalEnv, collect_point_demos
+        >>> collect_point_demos(PointGoalEnv(num_envs=4), seed=0, with_states=True)["sim_state"].shape
+        torch.Size([4, 10, 2])
     """
     if not isinstance(env, PointGoalEnv):
         raise TypeError(f"collect_point_demos: env must be a PointGoalEnv, got {type(env).__name__}.")

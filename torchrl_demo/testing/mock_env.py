@@ -27,6 +27,21 @@ class PointGoalEnv(EnvBase):
     records it with ``with_states=True``), so :class:`~torchrl_demo.envs.DemoStateReset` works on it.
     Actions are clipped to ``[-1, 1]`` and detached: no gradient flows into the env's state, as with
     a simulator. Each axis moves at most ``step_size`` per step, so every goal can be reached when ``max_steps >= 2 / step_size``.
+
+    Keyword Args:
+        num_envs: copies (batch size ``[num_envs]``).
+        dim: dimension of the point (and of the goals and actions); the observation has ``dim + 1`` entries.
+        max_steps: the episode length (truncation).
+        step_size: how far an action of 1 moves the point along an axis.
+        threshold: success radius (:class:`~torchrl_demo.envs.SparseGoalReward`).
+        device: the env's device.
+
+    Examples:
+        >>> from torchrl_demo.testing import PointGoalEnv
+        >>> env = PointGoalEnv(num_envs=2, max_steps=10)
+        >>> episodes = env.rollout(10, break_when_any_done=False)  # random actions
+        >>> episodes["next", "observation"].shape, bool(episodes["next", "truncated"][:, -1].all())
+        (torch.Size([2, 10, 3]), True)
     """
 
     task = "PointGoal"  # the task name of its demo sets (DemoStateReset checks it)
