@@ -34,7 +34,23 @@ __all__ = [
 
 
 def save_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, extra: dict[str, Any]) -> Path:
-    """Saves networks (with normalisers and targets), optimisers and ``extra`` (epoch, config...)."""
+    """Saves networks (with normalisers and targets), optimisers and ``extra`` (epoch, config...).
+
+    Written to ``path.tmp`` and renamed: a killed run never leaves a half-written checkpoint.
+
+    Args:
+        path: the file to write (its folder is created).
+
+    Keyword Args:
+        loss: the :class:`~torchrl_demo.objectives.GoalDDPGLoss` (its ``state_dict``: networks, targets,
+            normalisers).
+        optim: the :class:`~torchrl_demo.trainers.DDPGOptimizers`.
+        extra: tensors, numbers, strings and containers of them (``torch.load(weights_only=True)`` reads
+            them back).
+
+    Returns:
+        ``path``.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -45,7 +61,14 @@ def save_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimize
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The ``{"loss", "optim", "extra"}`` dict of a checkpoint, loaded with ``weights_only=True``
-    (it cannot run code); clear errors for a missing, unreadable or foreign file."""
+    (it cannot run code); clear errors for a missing, unreadable or foreign file.
+
+    Args:
+        path: a file of :func:`save_checkpoint`.
+
+    Returns:
+        The dict, its tensors on the CPU.
+    """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}.")
@@ -61,6 +84,18 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers | None = None) -> dict[str, Any]:
+    """Loads a checkpoint of :func:`save_checkpoint` into ``loss`` (and ``optim``).
+
+    Args:
+        path: the checkpoint.
+
+    Keyword Args:
+        loss: the :class:`~torchrl_demo.objectives.GoalDDPGLoss` to load (networks of the same shapes).
+        optim: the optimisers to load; None: left as they are.
+
+    Returns:
+        The checkpoint's ``extra``. Raises ``ValueError`` when it does not match these networks or optimisers.
+    """
     state = read_checkpoint(path)
     try:
         loss.load_state_dict(state["loss"])
@@ -74,7 +109,16 @@ def load_checkpoint(path: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimize
 def load_actor(path: str | Path, *, loss: GoalDDPGLoss) -> dict[str, Any]:
     """Initialises the actor (weights, normalisers) and its target from the actor of the
     checkpoint at ``path`` (e.g. a ``bc`` run's ``best.pt``); the critic is left as it is.
-    Returns the checkpoint's ``extra``."""
+
+    Args:
+        path: a checkpoint of :func:`save_checkpoint`.
+
+    Keyword Args:
+        loss: the :class:`~torchrl_demo.objectives.GoalDDPGLoss` whose actor and target actor to set.
+
+    Returns:
+        The checkpoint's ``extra``.
+    """
     state = read_checkpoint(path)
     weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
     if not weights:
@@ -98,6 +142,17 @@ def save_training_state(
     Written to ``state.tmp`` first and swapped in by renames, so a run killed at any point leaves
     either the previous or the new state complete (:func:`load_training_state` falls back to
     ``state.old`` if it was killed between the two renames).
+
+    Args:
+        directory: the run's directory.
+
+    Keyword Args:
+        loss, optim: as :func:`save_checkpoint`.
+        buffer: the replay buffer (its ``dumps``); None: none.
+        extra: as :func:`save_checkpoint` (the torch RNG state is added).
+
+    Returns:
+        The state directory, ``directory/state``.
     """
     import shutil
 
@@ -119,7 +174,17 @@ def save_training_state(
 def find_training_state(directory: str | Path, *, with_buffer: bool = True) -> Path:
     """The state directory :func:`load_training_state` restores from: ``directory/state``, or
     ``state.old`` if the run was killed between the two renames of :func:`save_training_state`.
-    Its ``checkpoint.pt`` tells the epoch before anything is built (``read_checkpoint``)."""
+    Its ``checkpoint.pt`` tells the epoch before anything is built (``read_checkpoint``).
+
+    Args:
+        directory: the run's directory.
+
+    Keyword Args:
+        with_buffer: the state must hold the replay buffer too (``buffer/``).
+
+    Returns:
+        The state directory; ``FileNotFoundError`` where there is none.
+    """
     directory = Path(directory)
     for name in ("state", "state.old"):
         state = directory / name
@@ -134,7 +199,18 @@ def find_training_state(directory: str | Path, *, with_buffer: bool = True) -> P
 def load_training_state(
     directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer | None
 ) -> dict[str, Any]:
-    """Restores what :func:`save_training_state` wrote; returns its ``extra``."""
+    """Restores what :func:`save_training_state` wrote, and the torch RNG state.
+
+    Args:
+        directory: the run's directory.
+
+    Keyword Args:
+        loss, optim: loaded as :func:`load_checkpoint` loads them.
+        buffer: the replay buffer to ``loads`` into; None: the state's buffer is not read.
+
+    Returns:
+        The ``extra`` it was saved with (without the RNG state).
+    """
     state = find_training_state(directory, with_buffer=buffer is not None)
     extra = load_checkpoint(state / "checkpoint.pt", loss=loss, optim=optim)
     if buffer is not None:
@@ -173,6 +249,9 @@ def save_policy(path: str | Path, actor: GoalActor | TensorDictModule, *, in_key
 
     Raises ``TypeError`` for an actor these arguments cannot describe (another module, a subclass,
     another network), at saving time rather than at loading time.
+
+    Returns:
+        ``path``.
     """
     module = actor.module if isinstance(actor, TensorDictModule) else actor
     if in_keys is None:
@@ -217,9 +296,22 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> TensorD
     the normalisers' ``eps`` and clip of its config (``agent.norm_eps``, ``agent.norm_clip``).
     Loaded with ``weights_only=True``: the file cannot run code.
 
-    Example:
-        >>> policy = load_policy("runs/<id>/policy.pt")
-        >>> td = policy(env.reset())  # writes "action"
+    Args:
+        path: a file of :func:`save_policy` or a recipe checkpoint.
+        device: where the policy's tensors go.
+
+    Returns:
+        The policy, a ``TensorDictModule``.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from torchrl_demo.modules import make_actor_critic
+        >>> from torchrl_demo.testing import PointGoalEnv
+        >>> from torchrl_demo.trainers import load_policy, save_policy
+        >>> policy, _, _ = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(8,))
+        >>> path = save_policy(f"{tempfile.mkdtemp()}/policy.pt", policy)
+        >>> load_policy(path)(PointGoalEnv().reset())["action"].shape  # writes "action"
+        torch.Size([1, 2])
     """
     path = Path(path)
     if not path.exists():

@@ -23,6 +23,24 @@ def evaluate(
     With a stacking ``reward_fn`` (one with ``within``, :class:`~torchrl_demo.envs.rewards.StackReward`)
     the result also has ``blocks_at_goal``: the mean number of blocks at their goals at the final
     step, the partial progress that a success rate of 0 hides (e.g. Stack4 early in training).
+
+    Args:
+        env: the evaluation env (never one with :class:`~torchrl_demo.envs.DemoStateReset`).
+        policy: the deterministic policy (a ``TensorDictModule`` writing ``action``; moved to the env's
+            device by :func:`on_env_device`).
+        num_episodes: episodes to run (rounds of ``env.batch_size`` copies, the last one cut).
+        max_steps: steps per episode.
+        reward_fn: the task's reward function; one with ``within`` adds ``blocks_at_goal``.
+
+    Returns:
+        ``{"success_rate", "return" (mean undiscounted return), "episodes", "outcomes"}`` (and
+        ``"blocks_at_goal"``).
+
+    Examples:
+        >>> from torchrl_demo.testing import PointGoalDemonstrator, PointGoalEnv
+        >>> from torchrl_demo.trainers import evaluate
+        >>> evaluate(PointGoalEnv(num_envs=2), PointGoalDemonstrator(0.2), num_episodes=4, max_steps=10)["success_rate"]
+        1.0
     """
     policy = on_env_device(policy, env)
     n_par = int(env.batch_size.numel()) if env.batch_size else 1
@@ -53,7 +71,15 @@ def evaluate(
 def on_env_device(policy, env: EnvBase):
     """``policy`` as a callable that gets ``env``'s outputs on its own device and gives its outputs back on
     ``env``'s (TorchRL's ``rollout`` moves nothing: a learner's policy on a GPU meets CPU env outputs);
-    ``policy`` itself where both are on one device."""
+    ``policy`` itself where both are on one device.
+
+    Args:
+        policy: a module (its first parameter or buffer says where it is) or any callable.
+        env: the env it acts in.
+
+    Returns:
+        ``policy``, or a function wrapping it.
+    """
     tensors = [*policy.parameters(), *policy.buffers()] if isinstance(policy, torch.nn.Module) else []
     device = tensors[0].device if tensors else None
     env_device = getattr(env, "device", None) or torch.device("cpu")
@@ -71,7 +97,16 @@ def on_env_device(policy, env: EnvBase):
 @torch.no_grad()
 def render_episode(env, policy, max_steps: int) -> list:
     """RGB frames of one deterministic episode of the first copy of a :class:`FetchEnv` built with
-    ``render_mode="rgb_array"`` (``max_steps + 1`` frames)."""
+    ``render_mode="rgb_array"`` (``max_steps + 1`` frames).
+
+    Args:
+        env: a :class:`~torchrl_demo.envs.FetchEnv` with ``render_mode="rgb_array"``.
+        policy: the deterministic policy.
+        max_steps: steps of the episode.
+
+    Returns:
+        A list of ``max_steps + 1`` RGB arrays.
+    """
     from torchrl.envs.utils import step_mdp
 
     policy = on_env_device(policy, env)
@@ -86,6 +121,16 @@ def render_episode(env, policy, max_steps: int) -> list:
 
 
 def save_gif(frames: list, path: str | Path, fps: int = 25) -> Path:
+    """Writes ``frames`` as a GIF.
+
+    Args:
+        frames: RGB arrays (:func:`render_episode`).
+        path: the file to write (its folder is created).
+        fps: frames per second.
+
+    Returns:
+        ``path``.
+    """
     import imageio.v2 as imageio
 
     path = Path(path)

@@ -40,6 +40,13 @@ class SeedTree:
     Keyword Args:
         salt: extra entropy words, for trees that must not coincide with any run's tree (the
             fixed evaluation sets use it).
+
+    Examples:
+        >>> from torchrl_demo.trainers import SeedTree
+        >>> seeds = SeedTree(0)
+        >>> a, b = seeds.env_seeds("train_env", 2)
+        >>> a != b, a == SeedTree(0).env_seeds("train_env", 1)[0], a != SeedTree(1).env_seeds("train_env", 1)[0]
+        (True, True, True)
     """
 
     def __init__(self, seed: int, *, salt: tuple[int, ...] = ()):
