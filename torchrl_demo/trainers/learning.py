@@ -29,6 +29,24 @@ __all__ = [
 
 @dataclass
 class DDPGOptimizers:
+    """The actor's and the critic's optimisers, saved and loaded together (:meth:`adam` builds the
+    recipe's).
+
+    Args:
+        actor: the optimiser of the actor's network.
+        critic: the optimiser of the critic's network.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.modules import make_actor_critic
+        >>> from torchrl_demo.objectives import GoalDDPGLoss
+        >>> from torchrl_demo.trainers import DDPGOptimizers
+        >>> _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(8,))
+        >>> optim = DDPGOptimizers.adam(GoalDDPGLoss(actor, critic, lambda_bc=0.0), actor_lr=1e-3, critic_lr=1e-3)
+        >>> sorted(optim.state_dict())
+        ['actor', 'critic']
+    """
+
     actor: torch.optim.Optimizer
     critic: torch.optim.Optimizer
 
@@ -57,6 +75,13 @@ def split_episodes(batch: TensorDictBase, done_key=("next", "done")) -> TensorDi
     Raises if an env's row does not end with a finished episode: HER needs whole episodes, so
     ``frames_per_batch`` must be a multiple of ``n_envs * episode_length`` with fixed-length
     episodes (Fetch: 50 steps, never terminated).
+
+    Args:
+        batch: a collector batch ``[n_envs, T]``.
+        done_key: where episode ends are read.
+
+    Returns:
+        ``batch.reshape(-1)``.
     """
     done = batch.get(done_key)
     last = done.reshape(*batch.shape, -1).any(-1)[..., -1]
@@ -69,7 +94,15 @@ def split_episodes(batch: TensorDictBase, done_key=("next", "done")) -> TensorDi
 
 
 def final_step_success(episodes: TensorDictBase, success_key=("next", "is_success"), done_key=("next", "done")) -> float:
-    """Mean of ``is_success`` at the last step of each episode in flat ``episodes``."""
+    """Mean of ``is_success`` at the last step of each episode in flat ``episodes``.
+
+    Args:
+        episodes: flat whole episodes ``[n]``.
+        success_key, done_key: where success and episode ends are read.
+
+    Returns:
+        A float in ``[0, 1]``.
+    """
     done = episodes.get(done_key).reshape(episodes.shape[0], -1).any(-1)
     return float(episodes.get(success_key).reshape(-1)[done].double().mean())
 
@@ -80,6 +113,13 @@ def update_normalizers(actor: GoalActor, sampler: HERSampler, episodes: TensorDi
 
     As baselines: ``num_samples`` defaults to the number of new transitions; goals are the
     relabelled ones, so the goal statistics cover achieved goals too.
+
+    Args:
+        actor: the :class:`~torchrl_demo.modules.GoalActor` whose ``obs_norm`` and ``goal_norm`` to update.
+        sampler: the :class:`~torchrl_demo.data.HERSampler` that relabels the sample
+            (:meth:`~torchrl_demo.data.HERSampler.sample_episodes`).
+        episodes: the new flat whole episodes.
+        num_samples: rows to draw; None: ``episodes.shape[0]``.
     """
     sample = sampler.sample_episodes(episodes, num_samples or episodes.shape[0])
     actor.obs_norm.update(sample.get("observation"))
@@ -115,9 +155,14 @@ def update(
       reads them from the batch's ``value_target`` entry): the target networks and the
       normalisers do not change during the steps (the target update comes after the last one), so
       each step gets the targets it would compute itself (to float32 rounding of the larger
-      matrix products). Measured on the project's CPU (3x256, 1 thread), 40 batches of 384 rows:
-      91 ms one batch per pass, 78 ms four per pass, 111 ms all in one pass (its activations leave
-      the caches); with bfloat16, 59 / 37 / 24 ms.
+      matrix products); how large a pass pays: docs/performance.md, "The fast loop: what was
+      measured and changed".
+
+    Args:
+        loss: the :class:`~torchrl_demo.objectives.GoalDDPGLoss`.
+        optim: its :class:`DDPGOptimizers`.
+        buffer: the replay buffer the batches are drawn from (above).
+        num_updates: gradient steps (>= 0).
 
     Keyword Args:
         device: where the networks are (the batches are moved there); None: the buffers' device.
@@ -125,8 +170,11 @@ def update(
             that dtype (matrix products in it; weights, optimiser states and targets stay float32).
         timing: seconds are added to its ``"replay_sampling"``, ``"update_math"`` and
             ``"target_update"`` entries.
+        max_rows: rows drawn per sampling call at most.
+        target_rows: rows per forward pass of the critic targets.
 
-    Returns the mean of each loss/metric term over the steps.
+    Returns:
+        The mean of each loss/metric term over the steps (floats).
     """
     from time import perf_counter
 
