@@ -294,6 +294,8 @@ def make_fetch_env(
 
     Args:
         task: one of :data:`FETCH_TASKS` or :data:`STACK_TASKS` (after ``import envs``).
+
+    Keyword Args:
         num_envs: number of copies.
         parallel: step each copy in its own worker process (``ParallelEnv`` of unbatched
             :class:`FetchEnv`); otherwise one in-process :class:`FetchEnv` steps them in turn.
