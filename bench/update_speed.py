@@ -31,7 +31,7 @@ from torchrl.data import TensorDictReplayBuffer  # noqa: E402
 
 from bench.her_sampling import ACT, GOAL, OBS, T  # noqa: E402  (FetchPush/PickAndPlace-shaped data)
 from bench.her_sampling import episodes as her_episodes  # noqa: E402
-from torchrl_demo.data import HERSampler, PackedTensorStorage  # noqa: E402
+from torchrl_demo.data import DemoMixReplayBuffer, HERSampler, PackedTensorStorage  # noqa: E402
 from torchrl_demo.data.demos import make_demo_buffer  # noqa: E402
 from torchrl_demo.envs import SparseGoalReward  # noqa: E402
 from torchrl_demo.modules import make_actor_critic  # noqa: E402
@@ -65,13 +65,14 @@ def setup(device: str, agent_rows: int, demo_rows: int, buffer_episodes: int):
 def measure(device, threads, dtype, agent_rows, demo_rows, updates, repeats, buffer_episodes) -> float:
     torch.set_num_threads(threads)
     loss, optim, buffer, demos = setup(device, agent_rows, demo_rows, buffer_episodes)
-    kwargs = dict(demo_buffer=demos, batch_size=agent_rows, demo_batch_size=demo_rows, device=device, autocast=dtype)
+    mix = DemoMixReplayBuffer(buffer, demos, batch_size=agent_rows, demo_batch_size=demo_rows)
+    kwargs = dict(device=device, autocast=dtype)
     rates = []
     for r in range(repeats + 1):
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         t = time.perf_counter()
-        update(loss, optim, buffer, updates, **kwargs)
+        update(loss, optim, mix, updates, **kwargs)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         if r:  # the first block warms up

@@ -3,7 +3,7 @@
 Each run is the library's loop as ``recipes/train.py`` composes it, on a pure-torch goal env:
 collect whole episodes with the exploring policy -> write them to a :class:`HERSampler` buffer
 -> refresh the normalisers from relabelled samples -> ``update`` (agent rows, plus demo rows
-from :func:`make_demo_buffer` through :func:`sample_mixed`) and one target update; then ONE
+from :func:`make_demo_buffer`, mixed by a :class:`DemoMixReplayBuffer`) and one target update; then ONE
 deterministic evaluation of the final policy on ``EVAL_EPISODES`` fresh episodes (no best of
 noisy epoch evaluations). Methods are compared seed by seed, at the same budget.
 
@@ -27,7 +27,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_demo.data import HERSampler
+from torchrl_demo.data import DemoMixReplayBuffer, HERSampler
 from torchrl_demo.data.demos import make_demo_buffer
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
@@ -127,16 +127,14 @@ def train(
         demo_rows = setup.demo_batch_size
         # demos feed the normaliser too, as in baselines
         update_normalizers(actor, demos.sampler, episodes.reshape(-1))
+    mix = DemoMixReplayBuffer(buffer, demos, batch_size=setup.batch_size, demo_batch_size=demo_rows)
     for _ in range(setup.cycles):
         with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
             batch = env.rollout(setup.max_steps, explore_policy, break_when_any_done=False)  # [num_envs, T]
         episodes = split_episodes(batch)
         buffer.extend(episodes)
         update_normalizers(actor, sampler, episodes)
-        update(
-            loss, optim, buffer, setup.updates_per_cycle, demo_buffer=demos, batch_size=setup.batch_size,
-            demo_batch_size=demo_rows,
-        )
+        update(loss, optim, mix, setup.updates_per_cycle)
     success = evaluate(eval_env, policy, eval_episodes, setup.max_steps)["success_rate"]
     return success, loss
 

@@ -5,12 +5,10 @@ import warnings
 
 import pytest
 import torch
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from tests.data.test_her import GOAL
 from tests.data.test_her import episodes as her_episodes
-from torchrl_demo.data import HERSampler
-from torchrl_demo.data.demos import DemoSetError, load_demo_set, make_demo_buffer, sample_mixed, save_demo_set
+from torchrl_demo.data.demos import DemoSetError, load_demo_set, make_demo_buffer, save_demo_set
 from torchrl_demo.envs import SparseGoalReward
 
 
@@ -128,18 +126,3 @@ def test_demo_buffer_relabels_demos_with_her():
     assert (batch["desired_goal"][m, 1] >= batch["observation"][m, 1] + 1).all()
     assert (batch["desired_goal"][~m] == GOAL).all()
     assert (batch["next", "reward"] == 0).any()
-
-
-def test_sample_mixed_exact_counts_and_flags():
-    agent = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), sampler=HERSampler(SparseGoalReward(0.05)))
-    agent.extend(her_episodes([10] * 5))
-    demo_td = demo_episodes(n=3, T=10).exclude("observation", ("next", "observation"))
-    demo_td.set("observation", torch.zeros(3, 10, 2))
-    demo_td.set(("next", "observation"), torch.zeros(3, 10, 2))
-    demos = make_demo_buffer(demo_td, SparseGoalReward(0.05), batch_size=128)
-    batch = sample_mixed(agent, demos, 1024, 128)
-    assert batch.shape == (1152,)
-    assert (~batch["is_demo"][:1024]).all() and batch["is_demo"][1024:].all()
-    assert (batch["achieved_goal"][1024:, 0] >= 100).all()  # demo episode ids start at 100
-    assert (batch["achieved_goal"][:1024, 0] < 100).all()
-    assert sample_mixed(agent, demos, 64, 0).shape == (64,)

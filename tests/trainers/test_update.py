@@ -2,7 +2,7 @@
 steps of a cycle and the critic targets of all steps computed before the first, against a plain
 reference loop that draws and computes per step; and its bfloat16 mode.
 
-The reference is written here from the loss's public pieces (one ``sample_mixed`` and one
+The reference is written here from the loss's public pieces (one draw per buffer and one
 ``loss(batch)`` per step, targets computed inside), not from ``update``'s code.
 """
 
@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer
 
-from torchrl_demo.data import HERSampler, PackedTensorStorage
+from torchrl_demo.data import DemoMixReplayBuffer, HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import IS_DEMO_KEY, make_demo_buffer
 from torchrl_demo.envs import SparseGoalReward
 from torchrl_demo.modules import make_actor_critic
@@ -71,6 +71,10 @@ def _setup(seed: int = 0, with_demos: bool = True):
     return loss, optim, buffer, demos
 
 
+def _mix(buffer, demos, batch_size=32, demo_batch_size=16):
+    return DemoMixReplayBuffer(buffer, demos, batch_size=batch_size, demo_batch_size=demo_batch_size if demos is not None else 0)
+
+
 def _state(loss) -> dict:
     return {k: v.detach().clone() for k, v in loss.state_dict().items()}
 
@@ -103,7 +107,7 @@ def test_update_equals_one_draw_and_one_target_per_step(with_demos):
     assert all(torch.equal(start[k], v) for k, v in _state(loss_b).items())
     n = 6
     for _ in range(2):  # two cycles: the second starts from moved target networks
-        update(loss_a, optim_a, buffer_a, n, demo_buffer=demos_a, batch_size=32, demo_batch_size=16 if with_demos else 0)
+        update(loss_a, optim_a, _mix(buffer_a, demos_a), n)
         _reference_update(loss_b, optim_b, buffer_b, demos_b, n, 32, 16 if with_demos else 0)
     after_a, after_b = _state(loss_a), _state(loss_b)
     moved = [k for k in after_a if not torch.equal(after_a[k], start[k])]
@@ -123,27 +127,27 @@ def test_update_draws_in_several_calls_when_rows_exceed_max_rows():
         return real(*args, **kwargs)
 
     buffer_a.sample = counting
-    terms = update(loss_a, optim_a, buffer_a, 5, demo_buffer=demos_a, batch_size=32, demo_batch_size=16, max_rows=2 * 48)
+    terms = update(loss_a, optim_a, _mix(buffer_a, demos_a), 5, max_rows=2 * 48)
     assert draws == [64, 64, 32]  # 2 + 2 + 1 steps of 32 agent rows
     assert set(terms) >= {"loss_value", "loss_actor", "loss_bc", "demo_rows"} and terms["demo_rows"] == 16
 
 
 def test_sample_batches_shape_and_demo_flags():
     _, _, buffer, demos = _setup()
-    batches = sample_batches(buffer, 4, 32, demo_buffer=demos, demo_batch_size=16, keys=["observation", "action"])
+    batches = sample_batches(_mix(buffer, demos), 4, keys=["observation", "action"])
     assert batches.shape == (4, 48)
     flags = batches.get(IS_DEMO_KEY)
     assert not flags[:, :32].any() and flags[:, 32:].all()
     assert set(batches.keys()) == {"observation", "action", IS_DEMO_KEY}
     assert sample_batches(buffer, 3).shape == (3, 32)  # the buffer's own batch size, no demos
-    with pytest.raises(ValueError, match="num_batches must be >= 1"):
+    with pytest.raises(ValueError, match="num_batches must be an int >= 1"):
         sample_batches(buffer, 0)
 
 
 def test_timing_parts_are_filled():
     loss, optim, buffer, demos = _setup()
     timing = {}
-    update(loss, optim, buffer, 3, demo_buffer=demos, batch_size=32, demo_batch_size=16, timing=timing)
+    update(loss, optim, _mix(buffer, demos), 3, timing=timing)
     assert set(timing) == {"replay_sampling", "update_math", "target_update"} and all(v > 0 for v in timing.values())
 
 
@@ -153,9 +157,8 @@ def test_bfloat16_updates_stay_close_to_float32():
     loss_a, optim_a, buffer_a, demos_a = _setup()
     loss_b, optim_b, buffer_b, demos_b = _setup()
     start = _state(loss_a)
-    terms_a = update(loss_a, optim_a, buffer_a, 4, demo_buffer=demos_a, batch_size=32, demo_batch_size=16)
-    terms_b = update(loss_b, optim_b, buffer_b, 4, demo_buffer=demos_b, batch_size=32, demo_batch_size=16,
-                     autocast=torch.bfloat16)
+    terms_a = update(loss_a, optim_a, _mix(buffer_a, demos_a), 4)
+    terms_b = update(loss_b, optim_b, _mix(buffer_b, demos_b), 4, autocast=torch.bfloat16)
     a, b = _state(loss_a), _state(loss_b)
     assert all(v.dtype == start[k].dtype for k, v in b.items())  # float32 weights, float64 normaliser sums
     net = [k for k in a if k.startswith(("actor.net", "critic.net"))]
@@ -175,8 +178,8 @@ def test_update_on_cuda_matches_cpu():
     loss_b, optim_b, buffer_b, demos_b = _setup()
     loss_b.to("cuda")
     optim_b = DDPGOptimizers.adam(loss_b, actor_lr=1e-3, critic_lr=1e-3)
-    update(loss_a, optim_a, buffer_a, 4, demo_buffer=demos_a, batch_size=32, demo_batch_size=16)
-    update(loss_b, optim_b, buffer_b, 4, demo_buffer=demos_b, batch_size=32, demo_batch_size=16, device="cuda")
+    update(loss_a, optim_a, _mix(buffer_a, demos_a), 4)
+    update(loss_b, optim_b, _mix(buffer_b, demos_b), 4, device="cuda")
     assert buffer_b.storage.device == torch.device("cpu")
     a, b = _state(loss_a), _state(loss_b)
     for k in a:

@@ -5,13 +5,15 @@ from torchrl_demo.data.demos import (
     DemoSetError,
     load_demo_set,
     make_demo_buffer,
-    sample_mixed,
     save_demo_set,
 )
 from torchrl_demo.data.her import HER_STRATEGIES, HERSampler, episode_bounds, her_goal_offsets
+from torchrl_demo.data.mixing import DemoMixReplayBuffer
 from torchrl_demo.data.storage import PackedTensorStorage
+from torchrl_demo.data.transforms import NormalizerUpdate
 
 __all__ = [
-    "DemoSetError", "HERSampler", "HER_STRATEGIES", "IS_DEMO_KEY", "PackedTensorStorage", "episode_bounds",
-    "her_goal_offsets", "load_demo_set", "make_demo_buffer", "sample_mixed", "save_demo_set",
+    "DemoMixReplayBuffer", "DemoSetError", "HERSampler", "HER_STRATEGIES", "IS_DEMO_KEY", "NormalizerUpdate",
+    "PackedTensorStorage", "episode_bounds",
+    "her_goal_offsets", "load_demo_set", "make_demo_buffer", "save_demo_set",
 ]

@@ -32,7 +32,6 @@ __all__ = [
     "load_demo_set",
     "check_demo_set_fits",
     "make_demo_buffer",
-    "sample_mixed",
     "IS_DEMO_KEY",
 ]
 
@@ -381,29 +380,3 @@ def make_demo_buffer(
     )
     buffer.extend(flat)
     return buffer
-
-
-def sample_mixed(
-    agent_buffer, demo_buffer, batch_size: int, demo_batch_size: int, *, keys: list | None = None
-) -> TensorDictBase:
-    """``batch_size`` agent rows then ``demo_batch_size`` demo rows in one TensorDict, with a bool
-    ``is_demo`` mask (paper: N=1024, N_D=128). Both buffers relabel with their own HER sampler.
-
-    ``keys``: the entries to keep (e.g. what the loss reads); both batches must have them. By
-    default, every entry of the agent batch (but ``index``), which the demo batch must have too.
-    """
-    agent = agent_buffer.sample(batch_size)
-    agent.set(IS_DEMO_KEY, torch.zeros(agent.shape[0], dtype=torch.bool))
-    if keys is None:
-        keys = [k for k in agent.keys(include_nested=True, leaves_only=True) if k != "index"]
-    else:
-        keys = list(dict.fromkeys([*keys, IS_DEMO_KEY]))
-    parts = [agent]
-    if demo_batch_size > 0:
-        parts.append(demo_buffer.sample(demo_batch_size))
-    for name, part in zip(("agent", "demo"), parts):
-        present = set(part.keys(include_nested=True, leaves_only=True))
-        missing = [k for k in keys if k not in present]
-        if missing:
-            raise KeyError(f"sample_mixed: {name} batches lack entries {missing}.")
-    return torch.cat([part.select(*keys) for part in parts])

@@ -87,7 +87,7 @@ def demo_mask(td: TensorDictBase, key: NestedKey, owner: str, hint: str | None =
     demo = td.get(key, None)
     if demo is None:
         raise KeyError(
-            f"{owner}: the batch has no demo mask {key!r} (torchrl_demo.data.demos.sample_mixed writes it)"
+            f"{owner}: the batch has no demo mask {key!r} (torchrl_demo.data.DemoMixReplayBuffer writes it)"
             + (f"; {hint}." if hint else ".")
         )
     return demo.reshape(-1).bool()

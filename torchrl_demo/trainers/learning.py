@@ -14,6 +14,7 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 
 from torchrl_demo.data.her import HERSampler
+from torchrl_demo.data.mixing import DemoMixReplayBuffer
 from torchrl_demo.modules.networks import GoalActor
 from torchrl_demo.objectives.ddpg import GoalDDPGLoss
 
@@ -129,25 +130,25 @@ def update_normalizers(actor: GoalActor, sampler: HERSampler, episodes: TensorDi
 def update(
     loss: GoalDDPGLoss,
     optim: DDPGOptimizers,
-    buffer: ReplayBuffer,
+    buffer: ReplayBuffer | DemoMixReplayBuffer,
     num_updates: int,
     *,
-    demo_buffer: ReplayBuffer | None = None,
-    batch_size: int | None = None,
-    demo_batch_size: int = 0,
     device: torch.device | str | None = None,
     autocast: torch.dtype | None = None,
     timing: dict[str, float] | None = None,
     max_rows: int = 32768,
     target_rows: int = 2048,
 ) -> dict[str, float]:
-    """``num_updates`` gradient steps on batches from ``buffer`` (plus ``demo_batch_size`` rows of
-    ``demo_buffer`` per batch, flagged ``is_demo``), then one target update (``loss.polyak``).
+    """``num_updates`` gradient steps on batches from ``buffer``, then one target update (``loss.polyak``).
+
+    ``buffer``: a :class:`~torchrl_demo.data.DemoMixReplayBuffer` (agent rows, then demo rows flagged
+    ``is_demo``, in every batch) or a plain replay buffer (batches of its own ``batch_size``: the demo
+    buffer alone for BC).
 
     How it is fast (bench/train_throughput.py) without changing what is computed:
 
-    - the batches of all the steps are drawn in one call per buffer (``num_updates * batch_size``
-      rows, at most ``max_rows`` per call): the same distribution as one draw per step (every row
+    - the batches of all the steps are drawn in one call per buffer (``num_updates`` times the rows,
+      at most ``max_rows`` per call): the same distribution as one draw per step (every row
       is drawn independently, and the buffers do not change between the steps of a cycle), for
       one pass of sampling and relabelling bookkeeping instead of ``num_updates``;
     - the critic targets of all the steps are computed before the first step, by forward passes
@@ -165,7 +166,8 @@ def update(
         num_updates: gradient steps (>= 0).
 
     Keyword Args:
-        device: where the networks are (the batches are moved there); None: the buffers' device.
+        device: where the networks are (the batches are moved there, from pinned memory for CUDA);
+            None: the buffers' device.
         autocast: e.g. ``torch.bfloat16``: the steps' forward passes under ``torch.autocast`` of
             that dtype (matrix products in it; weights, optimiser states and targets stay float32).
         timing: seconds are added to its ``"replay_sampling"``, ``"update_math"`` and
@@ -178,23 +180,21 @@ def update(
     """
     from time import perf_counter
 
-    if demo_buffer is not None and batch_size is None:
-        raise ValueError("update: with a demo_buffer, give batch_size (agent rows per batch).")
     if num_updates < 0:
         raise ValueError(f"update: num_updates must be >= 0, got {num_updates}.")
-    rows = (batch_size or buffer.batch_size) + (demo_batch_size if demo_buffer is not None else 0)
+    rows = buffer.rows if isinstance(buffer, DemoMixReplayBuffer) else buffer.batch_size
     per_call = max(1, max_rows // max(rows, 1))
     totals: dict[str, float] = {}
     clock = {"replay_sampling": 0.0, "update_math": 0.0, "target_update": 0.0}
     device_type = torch.device(device).type if device is not None else "cpu"
+    pin = device_type == "cuda"  # host-to-device copies from page-locked memory, asynchronous
     done = 0
     while done < num_updates:
         n = min(per_call, num_updates - done)
         t0 = perf_counter()
-        batches = sample_batches(buffer, n, batch_size, demo_buffer=demo_buffer, demo_batch_size=demo_batch_size,
-                                 keys=loss.in_keys)
+        batches = sample_batches(buffer, n, keys=loss.in_keys)
         if device is not None:
-            batches = batches.to(device, non_blocking=True)
+            batches = (batches.pin_memory() if pin else batches).to(device, non_blocking=True)
         t1 = perf_counter()
         if loss.uses_critic:
             # fixed target networks and normalisers within the cycle: the targets of many steps per pass
@@ -227,32 +227,21 @@ def update(
 
 
 def sample_batches(
-    buffer: ReplayBuffer,
-    num_batches: int,
-    batch_size: int | None = None,
-    *,
-    demo_buffer: ReplayBuffer | None = None,
-    demo_batch_size: int = 0,
-    keys: list | None = None,
+    buffer: ReplayBuffer | DemoMixReplayBuffer, num_batches: int, *, keys: list | None = None
 ) -> TensorDictBase:
-    """``num_batches`` training batches ``[num_batches, batch_size (+ demo_batch_size)]`` drawn in one
-    call per buffer: ``batch_size`` agent rows then ``demo_batch_size`` demo rows per batch, with the
-    ``is_demo`` mask (:func:`~torchrl_demo.data.demos.sample_mixed`, called with ``num_batches`` times
-    the rows). ``batch_size`` None: the buffer's own; ``keys``: the entries to keep."""
-    from torchrl_demo.data.demos import sample_mixed
-
-    if num_batches < 1:
-        raise ValueError(f"sample_batches: num_batches must be >= 1, got {num_batches}.")
+    """``num_batches`` training batches ``[num_batches, rows]`` drawn in one call per buffer: of a
+    :class:`~torchrl_demo.data.DemoMixReplayBuffer`, its agent rows then its demo rows per batch; of
+    a plain replay buffer, its own ``batch_size`` rows. ``keys``: the entries to keep (None: the mix's
+    own choice; every entry but ``index`` of a plain buffer's rows)."""
+    if not (isinstance(num_batches, int) and num_batches >= 1):
+        raise ValueError(f"sample_batches: num_batches must be an int >= 1, got {num_batches!r}.")
+    if isinstance(buffer, DemoMixReplayBuffer):
+        return buffer.sample(num_batches, keys=keys)
     import warnings
 
     with warnings.catch_warnings():
         # TorchRL warns whenever sample(n) differs from the buffer's batch_size: here it always does, on purpose
         warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
-        if demo_buffer is None:
-            n = batch_size or buffer.batch_size
-            batch = buffer.sample(num_batches * n)
-            batch = batch.select(*keys) if keys is not None else batch.exclude("index")
-            return batch.reshape(num_batches, n)
-        mixed = sample_mixed(buffer, demo_buffer, num_batches * batch_size, num_batches * demo_batch_size, keys=keys)
-    agent, demo = mixed[: num_batches * batch_size], mixed[num_batches * batch_size :]
-    return torch.cat([agent.reshape(num_batches, batch_size), demo.reshape(num_batches, demo_batch_size)], dim=1)
+        batch = buffer.sample(num_batches * buffer.batch_size)
+    batch = batch.select(*keys) if keys is not None else batch.exclude("index")
+    return batch.reshape(num_batches, buffer.batch_size)
