@@ -157,7 +157,7 @@ def sb3_settings(cfg, method: str) -> dict:
             problems.append(why)
 
     need(cfg.train.collect, "train.collect=False: SB3 has no offline (demo-only) training")
-    from recipes.train import actor_kind
+    from recipes.build import actor_kind
 
     actor = actor_kind(cfg.env.task, cfg.agent.actor)
     need(actor == "mlp", f"agent.actor={actor}: SB3's peer has MLP actors only")

@@ -9,7 +9,6 @@ state, and builds the collector last, so its workers start from what was loaded.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import functools
 import os
@@ -23,8 +22,9 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
 import envs  # noqa: F401  (registers the stacking tasks FetchStack{N}[Step]-v0)
-from recipes.config import RESUMABLE_CHANGES, Config, ConfigError, flag, flatten
-from torchrl_demo.data import HERSampler, PackedTensorStorage
+from recipes.config import Config, input_error
+from recipes.resume import read_resume_state
+from torchrl_demo.data import DemoMixReplayBuffer, HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import check_demo_set_fits, load_demo_set, make_demo_buffer
 from torchrl_demo.envs import (
     STACK_TASKS,
@@ -41,7 +41,6 @@ from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
 from torchrl_demo.trainers import (
     DDPGOptimizers,
     SeedTree,
-    find_training_state,
     load_actor,
     load_training_state,
     read_checkpoint,
@@ -59,7 +58,10 @@ class Components:
     optim: DDPGOptimizers
     sampler: HERSampler
     buffer: TensorDictReplayBuffer
+    """The agent's HER buffer (what the collector's batches are written to, saved with a resumable state)."""
     collector: Collector | None
+    learn_from: DemoMixReplayBuffer | TensorDictReplayBuffer
+    """What the updates sample: the agent buffer mixed with the demo rows, or the demo buffer alone offline (bc)."""
     demos: TensorDictReplayBuffer | None = None
     demo_metadata: dict | None = None
     curriculum: ReverseCurriculum | None = None
@@ -208,11 +210,16 @@ def build(cfg: Config, segment: int = 0) -> Components:
             resumed = load_training_state(
                 Path(cfg.log.out_dir) / cfg.log.resume, loss=loss, optim=optim, buffer=buffer if cfg.train.collect else None
             )
+    # every batch: train.batch_size agent rows, then demo.batch_size HER-relabelled demo rows flagged is_demo;
+    # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
+    learn_from = (DemoMixReplayBuffer(buffer, demos, batch_size=cfg.train.batch_size,
+                                      demo_batch_size=cfg.demo.batch_size if demos is not None else 0)
+                  if cfg.train.collect else demos)
     collector = None
     if cfg.train.collect:  # last: its workers start with everything above loaded
         collector = make_collector(cfg, env, explore_policy, seeds, segment, demo_reset)
-    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, demos,
-                      demo_metadata, curriculum, resumed)
+    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, learn_from,
+                      demos, demo_metadata, curriculum, resumed)
 
 
 def keep_dependency_notices() -> None:
@@ -223,38 +230,6 @@ def keep_dependency_notices() -> None:
     os.environ.update(TORCHRL_DEMO_VERBOSE="1", RL_LOGGING_LEVEL="INFO", MLFLOW_LOGGING_LEVEL="INFO")
     for name in ("torchrl", "mlflow"):
         logging.getLogger(name).setLevel(logging.INFO)
-
-
-@contextlib.contextmanager
-def input_error(key: str, value):
-    """Re-raises what reading the input of flag ``key`` raised (a missing, unreadable or mismatched
-    file, a refused option) as a :class:`ConfigError` that names the flag and its value."""
-    try:
-        yield
-    except ConfigError:
-        raise
-    except (ValueError, OSError, KeyError) as err:  # not TypeError: a bug must stay a traceback
-        message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
-        message = "; ".join(line.strip() for line in message.splitlines() if line.strip())  # one line
-        raise ConfigError(f"{flag(key)} {value}: {message}") from None
-
-
-def read_resume_state(cfg: Config) -> dict | None:
-    """The saved ``extra`` of ``--log.resume`` (None without it), checked against ``cfg`` before
-    anything is built: the state exists and is readable, the options match (:data:`RESUMABLE_CHANGES`
-    may differ) and ``--train.epochs`` leaves epochs to run."""
-    if not cfg.log.resume:
-        return None
-    with input_error("log.resume", cfg.log.resume):
-        state = find_training_state(Path(cfg.log.out_dir) / cfg.log.resume, with_buffer=cfg.train.collect)
-        extra = read_checkpoint(state / "checkpoint.pt")["extra"]
-        _check_resumable(extra["config"], flatten(cfg))
-    if extra["epoch"] >= cfg.train.epochs:
-        raise ConfigError(
-            f"{flag('log.resume')} {cfg.log.resume}: the run already did {extra['epoch']} epochs; pass "
-            f"{flag('train.epochs')} larger than {extra['epoch']} to continue it."
-        )
-    return extra
 
 
 def curriculum_settings(cfg: Config) -> dict | None:
@@ -360,29 +335,6 @@ def _demo_task(cfg: Config) -> str:
     except (OSError, ValueError):
         return cfg.env.task  # load_demo_set reports what is wrong with the set
     return recorded if isinstance(recorded, str) and same_world(recorded, cfg.env.task) else cfg.env.task
-
-
-def _saved_epoch(cfg: Config) -> int:
-    """The epoch the state of ``--log.resume`` was saved at (read and checked before anything is built)."""
-    return int(read_resume_state(cfg)["epoch"])
-
-
-# Options added after runs were saved, with the values those runs ran with: a run saved before an
-# option existed is resumed as if it had been given that value.
-ADDED_OPTIONS = {"train.collector": "sync", "train.device": "cpu", "train.precision": "float32", "ray.workers": 2,
-                 "ray.address": None, "agent.critic_weight_decay": None, "agent.critics": 1,
-                 "agent.critic_layer_norm": False, "agent.q_filter_margin": 0.0, "demo.curriculum": "uniform",
-                 "demo.curriculum_demos": None, "demo.curriculum_step": None, "demo.curriculum_window": 3,
-                 "demo.curriculum_threshold": 0.6, "log.verbose": False, "log.preset": None, "log.keep_state": True}
-
-
-def _check_resumable(saved: dict, given: dict) -> None:
-    saved = {**{k: v for k, v in ADDED_OPTIONS.items() if k in given}, **saved}
-    diff = {k: (saved.get(k), given.get(k)) for k in saved.keys() | given.keys() if saved.get(k) != given.get(k)}
-    diff = {k: v for k, v in diff.items() if k not in RESUMABLE_CHANGES}
-    if diff:
-        lines = ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in sorted(diff.items()))
-        raise ValueError(f"--log.resume: the options differ from the saved run's ({lines}); pass the same preset and flags.")
 
 
 def has_fast_bfloat16(device: str) -> bool:

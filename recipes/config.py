@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import types
 import typing
@@ -329,6 +330,20 @@ class ConfigError(ValueError):
     def __init__(self, message: str, problems: list[str] | None = None):
         super().__init__(message)
         self.problems = problems or [message]
+
+
+@contextlib.contextmanager
+def input_error(key: str, value):
+    """Re-raises what reading the input of flag ``key`` raised (a missing, unreadable or mismatched
+    file, a refused option) as a :class:`ConfigError` that names the flag and its value."""
+    try:
+        yield
+    except ConfigError:
+        raise
+    except (ValueError, OSError, KeyError) as err:  # not TypeError: a bug must stay a traceback
+        message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+        message = "; ".join(line.strip() for line in message.splitlines() if line.strip())  # one line
+        raise ConfigError(f"{flag(key)} {value}: {message}") from None
 
 
 @dataclass(frozen=True)

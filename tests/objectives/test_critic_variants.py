@@ -5,8 +5,8 @@ import pytest
 import torch
 from torch import nn
 
+from recipes.build import build
 from recipes.config import Config
-from recipes.train import build
 from tests.objectives.test_ddpg import make
 from torchrl_demo.modules import QEnsemble, make_actor_critic
 from torchrl_demo.objectives import GoalDDPGLoss, q_filter, q_filtered_bc, value_bounds

@@ -1,4 +1,4 @@
-"""The fast loop's collector (recipes.train.make_collector, train.collector=async): a worker process
+"""The fast loop's collector (recipes.build.make_collector, train.collector=async): a worker process
 collects batch c + 1 while the learner learns from batch c.
 
 What must hold: every batch is collected with ONE version of the weights, the learner's when it took
@@ -14,8 +14,9 @@ import dataclasses
 import pytest
 import torch
 
+from recipes.build import build, make_collector
 from recipes.config import Config
-from recipes.train import build, main, make_collector
+from recipes.train import main
 from torchrl_demo.trainers import SeedTree
 
 pytestmark = pytest.mark.mujoco
@@ -77,7 +78,8 @@ def test_runs_saved_before_the_loop_options_resume_as_they_ran():
     """A run saved before the fast loop has no train.collector / precision / device in its config: it ran the
     synchronous float32 loop on the CPU, so resuming it with those values is accepted, bfloat16 is not."""
     from recipes.config import flatten
-    from recipes.train import ADDED_OPTIONS, _check_resumable
+    from recipes.resume import ADDED_OPTIONS
+    from recipes.resume import check_resumable as _check_resumable
 
     given = flatten(Config())
     old = {k: v for k, v in given.items() if k not in ADDED_OPTIONS}

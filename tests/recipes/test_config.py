@@ -198,7 +198,7 @@ def test_main_validates_before_building_anything(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="--train.epochs -3: must be >= 1"):
         train.main(cfg)
     with pytest.raises(ConfigError, match="--train.epochs -3: must be >= 1"):
-        train.build(cfg)
+        recipes.build.build(cfg)
     assert list(tmp_path.iterdir()) == []  # no run directory, no tracking store
 
 

@@ -7,11 +7,12 @@ import mlflow
 import pytest
 import torch
 
+from recipes.build import build
 from recipes.evaluate import evaluate_checkpoint
 from recipes.evaluate import main as evaluate_main
 from recipes.presets import her
 from recipes.report import main as report_main
-from recipes.train import _extra, build
+from recipes.train import _extra
 from torchrl_demo.trainers import save_checkpoint
 
 pytestmark = pytest.mark.mujoco

@@ -23,7 +23,8 @@ def test_recipe_trains_on_two_ray_workers(tmp_path, ray_down):
     the saved buffer holds every one of those episodes once, and each fed the normalisers once."""
     from pathlib import Path
 
-    from recipes.train import build, cli, main
+    from recipes.build import build
+    from recipes.train import cli, main
     from torchrl_demo.trainers import load_training_state
 
     flags = [

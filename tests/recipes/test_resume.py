@@ -10,8 +10,9 @@ import sys
 import mlflow
 import pytest
 
+from recipes.build import build
 from recipes.config import flatten
-from recipes.train import build, cli, main
+from recipes.train import cli, main
 from torchrl_demo.trainers import find_training_state, load_training_state, read_checkpoint
 
 pytestmark = pytest.mark.mujoco

@@ -1,13 +1,13 @@
 """Runs with different seeds share no env stream; training never meets an evaluation stream,
-also in a segment resumed at a late epoch (the streams come from recipes.train.build)."""
+also in a segment resumed at a late epoch (the streams come from recipes.build.build)."""
 
 import dataclasses
 
 import pytest
 import torch
 
+from recipes.build import build
 from recipes.presets import her
-from recipes.train import build
 
 pytestmark = pytest.mark.mujoco
 

@@ -6,9 +6,10 @@ import dataclasses
 import pytest
 import torch
 
+from recipes.build import actor_kind, build
 from recipes.evaluate import evaluate_checkpoint
 from recipes.presets import presets
-from recipes.train import actor_kind, build, cli, main
+from recipes.train import cli, main
 from tests.envs.test_demo_reset import RandomActor
 from torchrl_demo.envs import DemoStateReset, FetchEnv, split_stack_observation
 
@@ -119,7 +120,7 @@ def test_a_reverse_curriculum_run_logs_its_schedule_and_a_resume_continues_it(tm
     is logged and saved, and a resumed run's worker and learner both start from the saved schedule."""
     import json
 
-    from recipes.train import read_checkpoint
+    from torchrl_demo.trainers import read_checkpoint
 
     random_stack2_demos(tmp_path / "d", 2)
     flags = ["stack2-ours-reverse", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",

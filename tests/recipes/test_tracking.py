@@ -116,7 +116,7 @@ def test_unreachable_tracking_server_does_not_stop_training_and_sync_uploads_it(
     # the starting policy's evaluation (step 0) and the epoch's
     assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/success_rate")] == [0, summary["env_steps"]]
     assert sorted(a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")) == [
-        "checkpoints/best.pt", "checkpoints/checkpoint.pt"
+        "checkpoints/best.pt", "checkpoints/best_policy.pt", "checkpoints/checkpoint.pt", "checkpoints/policy.pt"
     ]
     assert [a.path for a in client.list_artifacts(run.info.run_id, "config")] == ["config/config.json"]
 
@@ -215,7 +215,8 @@ def test_mlflow_server_serves_the_run_with_video_and_curve(gate, tmp_path, monke
         files = get(f"artifacts/list?run_id={summary['run_id']}&path={folder}").get("files", [])
         listed[folder] = sorted(f["path"] for f in files)
     assert listed == {
-        "checkpoints": ["checkpoints/best.pt", "checkpoints/checkpoint.pt"],
+        "checkpoints": ["checkpoints/best.pt", "checkpoints/best_policy.pt", "checkpoints/checkpoint.pt",
+                        "checkpoints/policy.pt"],
         "videos": ["videos/epoch_0001.gif"],
         "config": ["config/config.json"],
     }

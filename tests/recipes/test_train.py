@@ -19,9 +19,10 @@ import torch
 from torchrl.envs import ParallelEnv
 
 import recipes.train as train
+from recipes.build import build
 from recipes.config import Config, flatten
 from recipes.presets import presets, reach_ci
-from recipes.train import build, cli, main
+from recipes.train import cli, main
 
 pytestmark = pytest.mark.mujoco
 
@@ -689,7 +690,7 @@ def test_the_recipe_flushes_subnormals(store):
 
 
 def test_precision_auto_follows_the_hardware(monkeypatch):
-    from recipes.train import resolve_precision
+    from recipes.build import resolve_precision
 
     assert cli(["push-her"]).train.precision == "auto" and cli(["push-ours-paper"]).train.precision == "auto"
     monkeypatch.setattr(torch._C._cpu, "_get_cpu_capability", lambda: {"amx_bf16": True, "avx512_f": True})
@@ -811,7 +812,7 @@ def test_a_run_fills_mlflow_context_tags_and_records_its_config_and_checkpoints(
 def test_the_demo_set_is_recorded_with_a_content_hash(demo, tmp_path):
     import shutil
 
-    from recipes.train import demo_set_digest
+    from recipes.records import demo_set_digest
 
     tags = demo.run.data.tags
     assert tags["demo_sha256"] == demo_set_digest(demo.cfg.demo.path) and tags["demo_task"] == "FetchReach-v4"
