@@ -806,7 +806,8 @@ def test_a_run_fills_mlflow_context_tags_and_records_its_config_and_checkpoints(
     assert config == ["config/config.json"]
     assert json.loads((ran.run_dir / "config.json").read_text())["agent.gamma"] == ran.cfg.agent.gamma
     checkpoints = sorted(a.path for a in client.list_artifacts(ran.summary["run_id"], "checkpoints"))
-    assert checkpoints == ["checkpoints/best.pt", "checkpoints/checkpoint.pt"]
+    assert checkpoints == ["checkpoints/best.pt", "checkpoints/best_policy.pt", "checkpoints/checkpoint.pt",
+                           "checkpoints/policy.pt"]
 
 
 def test_the_demo_set_is_recorded_with_a_content_hash(demo, tmp_path):
