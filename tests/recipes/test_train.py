@@ -826,3 +826,19 @@ def test_the_demo_set_is_recorded_with_a_content_hash(demo, tmp_path):
     assert demo_set_digest(copy) == tags["demo_sha256"]  # the contents, not the path
     (copy / "episodes" / "action.memmap").write_bytes(b"\0" * (copy / "episodes" / "action.memmap").stat().st_size)
     assert demo_set_digest(copy) != tags["demo_sha256"]
+
+
+def test_the_run_writes_policies_that_load_in_one_line(ran):
+    """policy.pt beside checkpoint.pt (and best_policy.pt beside best.pt): the actor with its normalisers,
+    acting as the checkpoint's actor does."""
+    from tensordict import TensorDict
+
+    from torchrl_demo.trainers import load_policy
+
+    obs = torch.randn(6, 10, generator=torch.Generator().manual_seed(0))  # FetchReach: 10 observation entries
+    goal = torch.randn(6, 3, generator=torch.Generator().manual_seed(1))
+    for policy_file, checkpoint in (("policy.pt", "checkpoint.pt"), ("best_policy.pt", "best.pt")):
+        a = load_policy(ran.run_dir / policy_file)(TensorDict(observation=obs, desired_goal=goal, batch_size=[6]))
+        b = load_policy(ran.run_dir / checkpoint)(TensorDict(observation=obs, desired_goal=goal, batch_size=[6]))
+        assert torch.equal(a["action"], b["action"])
+    assert load_policy(ran.run_dir / "policy.pt").module.obs_norm.count > 0  # the statistics came along
