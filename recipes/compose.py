@@ -18,10 +18,18 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 from torchrl.record import CSVLogger
 
-from torchrl_demo.data import DemoMixReplayBuffer, HERSampler, NormalizerUpdate, PackedTensorStorage, make_demo_buffer
-from torchrl_demo.envs import DemoStateReset, fetch_reward_fn
+from torchrl_demo.data import (
+    DemoMixReplayBuffer,
+    HERSampler,
+    NormalizerUpdate,
+    PackedTensorStorage,
+    load_demo_set,
+    make_demo_buffer,
+)
+from torchrl_demo.envs import DemoStateReset, fetch_reward_fn, make_fetch_env
 from torchrl_demo.modules import GoalExploration, make_actor_critic
 from torchrl_demo.objectives import torchrl_method_loss, value_bounds
+from torchrl_demo.testing import PointGoalEnv, collect_point_demos
 from torchrl_demo.trainers import evaluate, update_normalizers
 
 
@@ -43,11 +51,8 @@ class Args:
 
 def make_env(args: Args, num_envs: int):
     if args.task == "PointGoal":
-        from torchrl_demo.testing import PointGoalEnv
-
         return PointGoalEnv(num_envs=num_envs, max_steps=10)
-    import envs  # noqa: F401  (registers the stacking tasks)
-    from torchrl_demo.envs import make_fetch_env
+    import envs  # noqa: F401, PLC0415 (registers the stacking tasks; needs MuJoCo, PointGoal runs without it)
 
     return make_fetch_env(args.task, num_envs=num_envs, seed=args.seed)
 
@@ -60,14 +65,10 @@ def main(args: Args) -> dict:
     base, eval_env = make_env(args, 2), make_env(args, 2)
     T = base.max_steps if args.task == "PointGoal" else base.max_episode_steps
     if args.demos is None:  # the toy task's own scripted demonstrations, with their states for the resets
-        from torchrl_demo.testing import PointGoalEnv, collect_point_demos
-
         episodes = collect_point_demos(PointGoalEnv(num_envs=16, max_steps=T), seed=args.seed + 1, with_states=True)
         states = torch.cat([episodes["sim_state"], episodes["next", "sim_state"][:, -1:]], 1)
         reset = DemoStateReset(states, episodes["next", "achieved_goal"][:, -1], p=args.reset_prob, task=args.task)
     else:
-        from torchrl_demo.data import load_demo_set
-
         episodes, _ = load_demo_set(args.demos, task=args.task)
         reset = DemoStateReset.from_demo_set(args.demos, p=args.reset_prob, seed=args.seed)
     env = TransformedEnv(base, reset)
@@ -107,5 +108,10 @@ def main(args: Args) -> dict:
     return {"success": success, "agent_rows": len(agent), "normalised_rows": int(actor.obs_norm.count)}
 
 
+def cli(args: list[str] | None = None) -> Args:
+    """The options of ``args`` (default ``sys.argv[1:]``), parsed; nothing is built."""
+    return tyro.cli(Args, args=args, prog="python -m recipes.compose", description=__doc__)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli())

@@ -6,6 +6,9 @@ from pathlib import Path
 import pytest
 
 HERE = Path(__file__).parent
+# notices of dependencies about how the tests use them on purpose: TorchRL's, for losses whose target
+# networks a test updates by hand; Minari's, about the metadata (author, code link) a test dataset leaves out
+THIRD_PARTY = ("ignore:No target network updater has been associated:UserWarning", "ignore::UserWarning:minari.*")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -14,3 +17,5 @@ def pytest_collection_modifyitems(config, items):
             # the last mark wins: errors, then the deprecation notices of the dependencies left as they are
             item.add_marker(pytest.mark.filterwarnings("error"))
             item.add_marker(pytest.mark.filterwarnings("ignore::DeprecationWarning"))
+            for message in THIRD_PARTY:
+                item.add_marker(pytest.mark.filterwarnings(message))
