@@ -33,11 +33,13 @@ import time
 import traceback
 from typing import Literal
 
+import gymnasium as gym
+import gymnasium_robotics
 import numpy as np
 import torch
 import tyro
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import HERReplayBuffer, LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.envs import SparseGoalReward
@@ -140,8 +142,6 @@ def setup_ours_lazy(size: int, writes: int, gen):
 
 
 def setup_torchrl(size: int, writes: int, gen):
-    from torchrl.data import HERReplayBuffer
-
     reward = SparseGoalReward(0.05)
 
     def reward_fn(td):
@@ -170,8 +170,6 @@ def setup_torchrl(size: int, writes: int, gen):
 
 def torchrl_full_rewrite(size: int, gen) -> str:
     """Fills torchrl's HERReplayBuffer completely, writes once more, samples: what happens."""
-    from torchrl.data import HERReplayBuffer
-
     reward = SparseGoalReward(0.05)
     rb = HERReplayBuffer(
         reward_fn=lambda td: reward(td["next", "achieved_goal"], td["desired_goal"]).unsqueeze(-1),
@@ -188,10 +186,8 @@ def torchrl_full_rewrite(size: int, gen) -> str:
 
 
 def setup_sb3(size: int, writes: int, gen):
-    import gymnasium as gym
-    import gymnasium_robotics
-    from stable_baselines3.common.vec_env import DummyVecEnv
-    from stable_baselines3.her import HerReplayBuffer
+    from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: PLC0415 (optional extra)
+    from stable_baselines3.her import HerReplayBuffer  # noqa: PLC0415 (optional extra)
 
     gym.register_envs(gymnasium_robotics)
     venv = DummyVecEnv([lambda: gym.make("FetchPush-v4")] * N_ENVS)

@@ -33,14 +33,22 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 import torch  # noqa: E402
 import tyro  # noqa: E402
 from tensordict.nn import TensorDictSequential  # noqa: E402
+from torchrl.collectors import Collector  # noqa: E402
+
+from torchrl_demo.collectors import (  # noqa: E402
+    make_ray_collector,
+    ray_init_config,
+    worker_env_fns,
+    worker_explore_seeds,
+)
+from torchrl_demo.envs import make_fetch_env  # noqa: E402
+from torchrl_demo.modules import GoalExploration, make_actor_critic  # noqa: E402
+from torchrl_demo.trainers import SeedTree  # noqa: E402
 
 T = 50  # Fetch episodes are 50 steps, never terminated early
 
 
 def _policy(task: str, hidden: tuple[int, ...], seeds):
-    from torchrl_demo.envs import make_fetch_env
-    from torchrl_demo.modules import GoalExploration, make_actor_critic
-
     probe = make_fetch_env(task, num_envs=1)
     obs, act = probe.observation_spec_unbatched, probe.action_spec_unbatched
     probe.close()
@@ -53,9 +61,6 @@ def _policy(task: str, hidden: tuple[int, ...], seeds):
 
 def measure_ray(args, workers: int) -> dict:
     """Env steps/s of ``workers`` Ray workers over ``args.batches`` batches after one warm-up batch."""
-    from torchrl_demo.collectors import make_ray_collector, worker_env_fns, worker_explore_seeds
-    from torchrl_demo.trainers import SeedTree
-
     seeds = SeedTree(args.seed)
     per_worker = args.envs_per_worker * args.episodes * T
     frames = workers * per_worker
@@ -89,11 +94,6 @@ def measure_ray(args, workers: int) -> dict:
 
 def measure_in_process(args) -> dict:
     """The peer: TorchRL's in-process ``Collector`` on one worker's env, same batches."""
-    from torchrl.collectors import Collector
-
-    from torchrl_demo.collectors import worker_env_fns
-    from torchrl_demo.trainers import SeedTree
-
     seeds = SeedTree(args.seed)
     frames = args.envs_per_worker * args.episodes * T
     env = worker_env_fns(args.task, seeds=seeds, num_workers=1, num_envs=args.envs_per_worker)[0]()
@@ -148,10 +148,7 @@ def cli(argv: list[str] | None = None) -> Args:
 
 def main(argv: list[str] | None = None) -> dict:
     args = cli(argv)
-
-    import ray
-
-    from torchrl_demo.collectors import ray_init_config
+    import ray  # noqa: PLC0415 (optional extra)
 
     torch.set_num_threads(1)
     counts = (1, 2)

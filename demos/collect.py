@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Annotated, Literal, NoReturn
 
+import gymnasium as gym
 import numpy as np
 import torch
 import tqdm
@@ -41,6 +42,7 @@ from demos.scripted import (
 )
 from torchrl_demo.data.demos import save_demo_set
 from torchrl_demo.envs import FETCH_TASKS, STACK_TASKS
+from torchrl_demo.envs.fetch import register_fetch_envs
 from torchrl_demo.envs.sim_state import get_sim_state
 from torchrl_demo.trainers import SeedTree, save_gif
 
@@ -172,10 +174,6 @@ def collect(
     """Returns ``(episodes [n, T], stats, videos)``; with ``only_success``, failed demos are
     discarded until ``episodes`` successful ones are found (at most ``max_attempts`` tries).
     ``style``: the demonstrator's (:func:`demos.scripted.make_demonstrator`)."""
-    import gymnasium as gym
-
-    from torchrl_demo.envs.fetch import register_fetch_envs
-
     register_fetch_envs()
     env = gym.make(task, render_mode="rgb_array" if render else None)
     demonstrator = make_demonstrator(task, quality, seed, style=style)

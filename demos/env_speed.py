@@ -14,7 +14,12 @@ import dataclasses
 import sys
 import time
 
+import gymnasium as gym
+import torch
 import tyro
+
+import envs  # noqa: F401  (registers FetchStack*)
+from torchrl_demo.envs.fetch import register_fetch_envs
 
 PROG = "python -m demos.env_speed"
 
@@ -42,12 +47,6 @@ def cli(argv: list[str] | None = None) -> Args:
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
     args = cli(argv)
-    import gymnasium as gym
-    import torch
-
-    import envs  # noqa: F401  (registers FetchStack*)
-    from torchrl_demo.envs.fetch import register_fetch_envs
-
     torch.set_num_threads(1)
     register_fetch_envs()
     made = {task: gym.make(task) for task in args.tasks}

@@ -16,8 +16,14 @@ import sys
 from pathlib import Path
 from typing import Annotated, NoReturn
 
+import gymnasium as gym
+import imageio.v2 as imageio
 import numpy as np
 import tyro
+
+import envs  # noqa: F401  (registers FetchStack*)
+from torchrl_demo.data.demos import load_demo_set
+from torchrl_demo.envs.sim_state import set_sim_state
 
 # Closer than Fetch's default camera (distance 2.5), looking at the table where the blocks are.
 CAMERA = {"distance": 1.1, "azimuth": 150.0, "elevation": -28.0, "lookat": np.array([1.3, 0.75, 0.52])}
@@ -36,11 +42,6 @@ def pick_episode(episodes, episode: int | None) -> int:
 
 def render_frames(task: str, states: np.ndarray, goals: np.ndarray, *, size: int) -> list[np.ndarray]:
     """``[len(states), size, size, 3]`` uint8 frames of the given recorded states."""
-    import gymnasium as gym
-
-    import envs  # noqa: F401  (registers FetchStack*)
-    from torchrl_demo.envs.sim_state import set_sim_state
-
     env = gym.make(task, render_mode="rgb_array", width=size, height=size, default_camera_config=CAMERA)
     env.reset(seed=0)
     frames = []
@@ -95,10 +96,6 @@ def cli(argv: list[str] | None = None) -> Args:
 
 def main(argv: list[str] | None = None) -> dict:
     args = cli(argv)
-    import imageio.v2 as imageio
-
-    from torchrl_demo.data.demos import load_demo_set
-
     episodes, meta = load_demo_set(args.demo_set)
     if not meta["has_sim_state"]:
         _refuse(f"{args.demo_set}: the set has no simulator states to render.")

@@ -17,9 +17,11 @@ import time
 import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
+import torch
 import tyro
 
 import envs  # noqa: F401  (registers FetchStack*)
+from torchrl_demo.envs import make_fetch_env
 from torchrl_demo.envs.stack_layout import MAX_STACK_BLOCKS, stack_task_id
 
 
@@ -65,16 +67,12 @@ def cli(argv: list[str] | None = None) -> Args:
 
 def main(argv: list[str] | None = None) -> None:
     args = cli(argv)
-    import torch
-
     torch.set_num_threads(1)
     gym.register_envs(gymnasium_robotics)
     tasks = ["FetchPickAndPlace-v4"] + [stack_task_id(n) for n in range(1, MAX_STACK_BLOCKS + 1)]
     gym_envs = {t: gym.make(t) for t in tasks}
     rl_envs = {}
     if args.torchrl:
-        from torchrl_demo.envs import make_fetch_env
-
         rl_envs = {t: make_fetch_env(t, num_envs=1, seed=0) for t in tasks}
     rng = np.random.default_rng(0)
     raw = {t: [] for t in tasks}

@@ -11,19 +11,24 @@ from __future__ import annotations
 
 import copy
 import functools
+import json
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiAsyncCollector
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 import envs  # noqa: F401  (registers the stacking tasks FetchStack{N}[Step]-v0)
+from demos.collect import main as collect_demos
 from recipes.config import Config, input_error
 from recipes.resume import read_resume_state
+from torchrl_demo.collectors import check_ray_address, make_ray_collector, worker_env_fns, worker_explore_seeds
 from torchrl_demo.data import DemoMixReplayBuffer, HERSampler, PackedTensorStorage
 from torchrl_demo.data.demos import check_demo_set_fits, load_demo_set, make_demo_buffer
 from torchrl_demo.envs import (
@@ -121,8 +126,6 @@ def build(cfg: Config, segment: int = 0) -> Components:
         with input_error("agent.init_actor", cfg.agent.init_actor):
             read_checkpoint(cfg.agent.init_actor)
     if cfg.train.collector == "ray" and cfg.ray.address is not None:
-        from torchrl_demo.collectors import check_ray_address
-
         with input_error("ray.address", cfg.ray.address):
             check_ray_address(cfg.ray.address)
     seeds = SeedTree(cfg.train.seed)
@@ -225,8 +228,6 @@ def build(cfg: Config, segment: int = 0) -> Components:
 def keep_dependency_notices() -> None:
     """``--log.verbose``: torchrl's and MLflow's INFO lines in this process and the workers it starts
     (recipes/__init__.py turns them off for a normal run)."""
-    import logging
-
     os.environ.update(TORCHRL_DEMO_VERBOSE="1", RL_LOGGING_LEVEL="INFO", MLFLOW_LOGGING_LEVEL="INFO")
     for name in ("torchrl", "mlflow"):
         logging.getLogger(name).setLevel(logging.INFO)
@@ -284,9 +285,6 @@ def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: 
         )
     task = _stack_spec(cfg.env.task) if cfg.env.task in STACK_TASKS else cfg.env.task  # workers get the EnvSpec
     if kind == "async":
-        from torchrl.collectors import MultiAsyncCollector
-        from torchrl.weight_update import SharedMemWeightSyncScheme
-
         make_env = functools.partial(
             _worker_env, task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
             seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
@@ -296,8 +294,6 @@ def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: 
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             auto_register_policy_transforms=False, num_threads=1,
         )
-    from torchrl_demo.collectors import make_ray_collector, worker_env_fns, worker_explore_seeds
-
     workers = cfg.ray.workers
     return make_ray_collector(
         worker_env_fns(task, seeds=seeds, num_workers=workers, num_envs=cfg.env.num_envs, segment=segment,
@@ -319,8 +315,6 @@ def shutdown_collector(collector) -> None:
 
 
 def _collect_default_demos(task: str, path: str) -> None:
-    from demos.collect import main as collect_demos
-
     print(f"{path} does not exist: collecting the default demo set (100 scripted {task} episodes, seed 0)")
     collect_demos(["--task", task, "--episodes", "100", "--seed", "0", "--out", path])
 
@@ -328,8 +322,6 @@ def _collect_default_demos(task: str, path: str) -> None:
 def _demo_task(cfg: Config) -> str:
     """The task a demo set must have been recorded on: the run's, or for stacking the other reward
     kind with the same blocks (same world; HER recomputes every reward), whichever the set names."""
-    import json
-
     try:
         recorded = json.loads((Path(cfg.demo.path) / "metadata.json").read_text()).get("task")
     except (OSError, ValueError):

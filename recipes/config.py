@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import torch
+
 from torchrl_demo.envs.fetch import FETCH_TASKS, max_episode_steps
 from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
 
@@ -551,8 +553,6 @@ def config_problems(cfg: Config) -> list[str]:
             f"{flag('train.device')} {cfg.train.device} use {flag('train.collector')} sync (the envs are on the CPU either way)"
         )
     if valid("train.device"):
-        import torch
-
         try:
             device = torch.device(cfg.train.device)
         except RuntimeError:

@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     paths = [Path(p) for p in args.checkpoints] + checkpoints_of(list(args.run), args.out_dir)
     client = None
     if args.log_to_run:
-        import mlflow
+        import mlflow  # noqa: PLC0415 (heavy; only --log-to-run needs it)
 
         client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
     results = []

@@ -3,6 +3,8 @@ per-epoch metrics, the variant the report groups it by, the demo set's content d
 
 from __future__ import annotations
 
+import getpass
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -43,8 +45,6 @@ def _flag_value(value) -> str:
 
 
 def _user() -> str:
-    import getpass
-
     try:
         return getpass.getuser()
     except (KeyError, OSError):  # no user name in this container
@@ -54,8 +54,6 @@ def _user() -> str:
 def demo_set_digest(path: str | Path) -> str:
     """sha256 over a demo set's files (names and contents, in sorted order): two sets at one path with
     other contents get other digests."""
-    import hashlib
-
     digest = hashlib.sha256()
     root = Path(path)
     for file in sorted(p for p in root.rglob("*") if p.is_file()):

@@ -55,6 +55,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import mlflow  # noqa: E402
 import tyro  # noqa: E402
 
+from recipes.evaluate import evaluate_checkpoint, log_result  # noqa: E402
 from recipes.stats import bootstrap_median_interval  # noqa: E402
 from torchrl_demo.record import DEFAULT_TRACKING_URI  # noqa: E402
 
@@ -346,8 +347,6 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
 def evaluate_missing(client, runs: dict, *, out_dir: str | Path, episodes: int, tracking_uri: str) -> int:
     """Re-evaluates (and logs) the final/best checkpoints of runs without re-evaluations, and, for
     offline sweeps, their final policies on the selection tasks. Returns how many were evaluated."""
-    from recipes.evaluate import evaluate_checkpoint, log_result
-
     done = 0
     for rs in runs.values():
         for r in rs:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -246,8 +247,6 @@ def _exit_on_sigterm() -> None:
     """SIGTERM raises SystemExit in the main thread, so the ``finally`` blocks shut the collector's
     workers down and end the MLflow run as on Ctrl-C (Python's default would end the process at once,
     leaving its worker processes behind)."""
-    import signal
-
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 

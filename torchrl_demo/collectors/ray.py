@@ -34,6 +34,7 @@ from __future__ import annotations
 import functools
 import os
 import re
+import socket
 from collections.abc import Callable, Sequence
 
 import torch
@@ -97,8 +98,6 @@ def check_ray_address(address: str, timeout: float = 5.0) -> None:
         address: ``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"`` (:func:`ray_init_config`).
         timeout: seconds to wait for the TCP connection.
     """
-    import socket
-
     ray_init_config(address, num_cpus=1)  # the form
     if address == "auto":
         return
@@ -226,7 +225,7 @@ def make_ray_collector(
         before the first batch). A local head started here is shut down by the collector's
         ``shutdown()``; a runtime this process was already connected to is left running.
     """
-    import ray
+    import ray  # noqa: PLC0415 (optional extra)
 
     create_env_fn = list(create_env_fn)
     if num_workers < 1:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Callable
 
@@ -84,8 +85,6 @@ def _name(key: tuple) -> str:
 
 
 def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {}
     for pkg in ("gymnasium-robotics", "mujoco", "gymnasium", "torchrl"):
         try:

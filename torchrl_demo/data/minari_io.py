@@ -13,11 +13,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from torchrl_demo.data.demos import DemoSetError, load_demo_set, save_demo_set
+from torchrl_demo.envs.fetch import register_fetch_envs
 
 __all__ = ["export_minari", "import_minari"]
 
@@ -26,8 +28,8 @@ _OBS = ("observation", "achieved_goal", "desired_goal")
 
 def _minari():
     try:
-        import minari
-        from minari.data_collector.episode_buffer import EpisodeBuffer
+        import minari  # noqa: PLC0415 (optional extra)
+        from minari.data_collector.episode_buffer import EpisodeBuffer  # noqa: PLC0415 (optional extra)
     except ImportError as err:
         raise ImportError("Minari export/import needs the optional extra: pip install -e '.[minari]'") from err
     return minari, EpisodeBuffer
@@ -47,10 +49,6 @@ def export_minari(demo_dir: str | Path, dataset_id: str, *, author: str = "torch
     Returns:
         The ``minari.MinariDataset`` that ``minari.create_dataset_from_buffers`` returns.
     """
-    import gymnasium as gym
-
-    from torchrl_demo.envs.fetch import register_fetch_envs
-
     minari, EpisodeBuffer = _minari()
     episodes, meta = load_demo_set(demo_dir)
     buffers = []

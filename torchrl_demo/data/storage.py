@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections import defaultdict
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -67,9 +69,6 @@ class PackedTensorStorage(LazyTensorStorage):
         """Writes the filled rows only (``len(self)`` of them, not the capacity: a run's resumable state
         grows with its data, not with ``buffer_size``), each entry a memory-mapped file, and the length
         and capacity in ``storage_metadata.json``."""
-        import json
-        from pathlib import Path
-
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         n = len(self)
@@ -81,9 +80,6 @@ class PackedTensorStorage(LazyTensorStorage):
 
     def loads(self, path) -> None:
         """Restores what :meth:`dumps` wrote (into this storage's capacity, which must hold it)."""
-        import json
-        from pathlib import Path
-
         path = Path(path)
         meta = json.loads((path / "storage_metadata.json").read_text())
         if meta.get("format") != "packed-rows-v1":

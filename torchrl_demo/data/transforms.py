@@ -52,7 +52,7 @@ class NormalizerUpdate(Transform):
         self.num_samples = num_samples
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from torchrl_demo.trainers.learning import update_normalizers
+        from torchrl_demo.trainers.learning import update_normalizers  # noqa: PLC0415 (import cycle: trainers imports data)
 
         update_normalizers(self._actor, self._sampler, tensordict.reshape(-1), self.num_samples)
         return tensordict

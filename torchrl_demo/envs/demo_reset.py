@@ -32,6 +32,7 @@ process's copy of the transform only.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -155,7 +156,7 @@ class DemoStateReset(Transform):
         if given, must be the set's task. ``num_episodes``: the set's first episodes only (None:
         all). ``curriculum``: the keyword arguments of a :class:`ReverseCurriculum` over them
         (``step_size``, ``window``, ``threshold``); None: uniform starts."""
-        from torchrl_demo.data.demos import DemoSetError, load_demo_set
+        from torchrl_demo.data.demos import DemoSetError, load_demo_set  # noqa: PLC0415 (import cycle: data imports envs)
 
         episodes, metadata = load_demo_set(path, task=task)
         if not metadata["has_sim_state"]:
@@ -176,8 +177,6 @@ class DemoStateReset(Transform):
     def for_worker(self, worker: int) -> "DemoStateReset":
         """A copy with the same demonstrations and its own random stream (one per worker process);
         the curriculum is copied too (each copy then follows the episodes it runs)."""
-        import copy
-
         seed = int(np.random.SeedSequence(self.seed, spawn_key=(int(worker),)).generate_state(1, np.uint64)[0] >> 1)
         return type(self)(self.states, self.final_goals, p=self.p, task=self.task, seed=seed,
                           curriculum=copy.deepcopy(self.curriculum))

@@ -22,6 +22,7 @@ import numbers
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -29,7 +30,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 
 from torchrl_demo.envs.rewards import SparseGoalReward, StackReward
-from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task
+from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, same_world
 
 if TYPE_CHECKING:
     from gymnasium.envs.registration import EnvSpec
@@ -69,10 +70,9 @@ def register_fetch_envs() -> None:
     It also installs :func:`~torchrl_demo.envs.mujoco_compat.apply_mujoco_compat` (a no-op on
     mujoco < 3.12). Takes no arguments and returns None; calling it again does no harm.
     """
-    import gymnasium as gym
-    import gymnasium_robotics
+    import gymnasium_robotics  # noqa: PLC0415 (torchrl_demo imports without MuJoCo)
 
-    from torchrl_demo.envs.mujoco_compat import apply_mujoco_compat
+    from torchrl_demo.envs.mujoco_compat import apply_mujoco_compat  # noqa: PLC0415 (imports mujoco)
 
     apply_mujoco_compat()  # gymnasium-robotics 1.4.2's Fetch envs on mujoco >= 3.12 (a no-op below)
     gym.register_envs(gymnasium_robotics)
@@ -91,8 +91,6 @@ def _check_task(task) -> str:
 
 def _stack_spec(task: str):
     """The registered ``EnvSpec`` of a stacking task; a clear error where ``envs`` was not imported."""
-    import gymnasium as gym
-
     if task not in gym.registry:
         raise RuntimeError(
             f"{task} is not registered with gymnasium in this process: `import envs` first (the stacking tasks "
@@ -145,8 +143,6 @@ class FetchEnv(EnvBase):
         task_id = _check_task(task)
         if num_envs is not None and num_envs < 1:
             raise ValueError(f"FetchEnv: num_envs must be None or >= 1, got {num_envs}.")
-        import gymnasium as gym
-
         register_fetch_envs()
         if task_id in STACK_TASKS and isinstance(task, str):
             task = _stack_spec(task)
@@ -244,7 +240,7 @@ class FetchEnv(EnvBase):
         so that its time limit counts the usual number of steps from there. The next output reads
         the restored observation (:class:`~torchrl_demo.envs.DemoStateReset` writes it into the
         reset's output)."""
-        from torchrl_demo.envs.sim_state import set_sim_state
+        from torchrl_demo.envs.sim_state import set_sim_state  # noqa: PLC0415 (imports mujoco)
 
         for i, state, goal in zip(copies, states, goals, strict=True):
             env = self.gym_envs[i]
@@ -260,8 +256,7 @@ class FetchEnv(EnvBase):
         """Raises ``ValueError`` unless simulator states of ``state_size`` entries and goals of ``goal_dim``
         entries recorded on ``task`` fit this env (the same world: a stacking task's sparse and step ids
         share one; the same model's state size)."""
-        from torchrl_demo.envs.sim_state import sim_state_size
-        from torchrl_demo.envs.stack_layout import same_world
+        from torchrl_demo.envs.sim_state import sim_state_size  # noqa: PLC0415 (imports mujoco)
 
         if not same_world(self.task, task):
             raise ValueError(f"DemoStateReset: the demonstrations are of {task!r}, the env runs {self.task!r}.")
@@ -321,7 +316,7 @@ def make_fetch_env(
     elif seed is not None and not isinstance(seed, (list, tuple)) and not hasattr(seed, "__len__"):
         raise TypeError(f"make_fetch_env: seed must be an int or a sequence of num_envs ints, got {type(seed).__name__}.")
     if isinstance(seed, int):
-        from torchrl_demo.trainers.seeds import SeedTree  # here: trainers imports this package
+        from torchrl_demo.trainers.seeds import SeedTree  # noqa: PLC0415 (import cycle: trainers imports envs)
 
         seeds = SeedTree(seed).env_seeds("train_env", num_envs)
     elif seed is not None:
@@ -364,8 +359,6 @@ def fetch_reward_fn(task: str) -> SparseGoalReward | StackReward:
         Fetch env with a dense reward.
     """
     task = _check_task(task)  # the id, also for an EnvSpec
-    import gymnasium as gym
-
     register_fetch_envs()
     if task in STACK_TASKS:
         env = gym.make(_stack_spec(task))

@@ -233,8 +233,8 @@ def apply_mujoco_compat() -> bool:
     Returns:
         Whether the replacements are installed (``False`` where none is needed).
     """
-    import gymnasium_robotics
-    from gymnasium_robotics.utils import mujoco_utils
+    import gymnasium_robotics  # noqa: PLC0415 (loaded only to patch it)
+    from gymnasium_robotics.utils import mujoco_utils  # noqa: PLC0415 (loaded only to patch it)
 
     if all(getattr(mujoco_utils, name) is fn for name, fn in _REPLACEMENTS.items()):
         return True

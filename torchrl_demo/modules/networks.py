@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 
 import torch
@@ -132,8 +133,6 @@ def _float32_output(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 
 def _clone_net(net: nn.Module) -> nn.Module:
-    import copy
-
     clone = copy.deepcopy(net)
     for p in clone.parameters():
         p.requires_grad_(False)

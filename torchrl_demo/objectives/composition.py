@@ -21,7 +21,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
+from torchrl.modules import ValueOperator
+from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate
+
+from torchrl_demo.objectives.bc import QFilteredBCLoss
+from torchrl_demo.objectives.targets import ClippedTD0Estimator
 
 __all__ = ["ActionL2Loss", "CombinedLoss", "tie_target_buffers", "torchrl_method_loss"]
 
@@ -224,12 +228,6 @@ def torchrl_method_loss(
     Returns:
         ``(loss, ddpg, updater)``: the combined loss, its ``DDPGLoss`` and a ``SoftUpdate(ddpg, tau=tau)``.
     """
-    from torchrl.modules import ValueOperator
-    from torchrl.objectives import DDPGLoss, SoftUpdate
-
-    from torchrl_demo.objectives.bc import QFilteredBCLoss
-    from torchrl_demo.objectives.targets import ClippedTD0Estimator
-
     value = ValueOperator(critic, in_keys=["observation", "desired_goal", "action"])
     ddpg = tie_target_buffers(DDPGLoss(policy, value, delay_actor=True, delay_value=True))
     ddpg.make_value_estimator(ClippedTD0Estimator, gamma=gamma, value_network=ddpg.actor_critic, target_range=target_range)

@@ -49,6 +49,8 @@ from typing import Any
 from torchrl.record.loggers import Logger
 from torchrl.record.loggers.common import _make_metrics_safe
 
+from torchrl_demo.trainers import save_gif
+
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
 __all__ = ["DEFAULT_TRACKING_URI", "LocalRun", "MLflowLogger", "git_commit", "mlflow_run_id", "upload"]
@@ -246,7 +248,7 @@ class _Remote:
     # -- uploads, each idempotent
     def push_metrics(self, rows: Sequence[dict]) -> int:
         """Logs every ``(key, step)`` of ``rows`` the MLflow run lacks; returns how many values it sent."""
-        from mlflow.entities import Metric
+        from mlflow.entities import Metric  # noqa: PLC0415 (heavy; needed only to upload)
 
         self._load()
         pending, sent = [], 0
@@ -264,7 +266,7 @@ class _Remote:
         return sent
 
     def push_params(self, params: Mapping[str, str]) -> int:
-        from mlflow.entities import Param
+        from mlflow.entities import Param  # noqa: PLC0415 (heavy; needed only to upload)
 
         self._load()
         missing = [Param(k, v) for k, v in params.items() if k not in self.params]
@@ -274,7 +276,7 @@ class _Remote:
         return len(missing)
 
     def push_tags(self, tags: Mapping[str, str]) -> int:
-        from mlflow.entities import RunTag
+        from mlflow.entities import RunTag  # noqa: PLC0415 (heavy; needed only to upload)
 
         items = [RunTag(k, v) for k, v in tags.items()]
         for i in range(0, len(items), 100):
@@ -295,7 +297,7 @@ class _Remote:
     def push_datasets(self, local: LocalRun, uri: str) -> int:
         """Logs each recorded input dataset (``MLflowLogger.log_dataset``) the MLflow run on ``uri`` lacks as an
         MLflow input (the run page's Datasets); returns how many it sent."""
-        from mlflow.entities import Dataset, DatasetInput, InputTag
+        from mlflow.entities import Dataset, DatasetInput, InputTag  # noqa: PLC0415 (heavy; needed only to upload)
 
         pending = [d for d in local.meta.get("datasets", []) if uri not in d.get("uploaded", [])]
         if pending:
@@ -360,7 +362,7 @@ def _push_all(remote: _Remote, local: LocalRun, uri: str) -> dict[str, Any]:
 
 
 def _client(uri: str):
-    import mlflow
+    import mlflow  # noqa: PLC0415 (heavy; needed only to upload)
 
     return mlflow.MlflowClient(tracking_uri=uri)
 
@@ -679,8 +681,6 @@ class MLflowLogger(Logger):
     def log_video(self, name: str, video, step: int | None = None, fps: int = 25, **kwargs) -> None:
         """Saves ``video`` (uint8, ``[T, C, H, W]``, or ``[N, T, C, H, W]`` whose last item is kept, as
         TorchRL's loggers take it) as ``videos/<name>[_step_<step>].gif`` in the run directory and logs it."""
-        from torchrl_demo.trainers import save_gif
-
         if kwargs:
             raise TypeError(f"log_video: unexpected options {sorted(kwargs)} (takes step and fps).")
         if video.ndim == 5:

@@ -4,6 +4,7 @@ policy (the actor with its normalisers) that loads in one line."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -154,8 +155,6 @@ def save_training_state(
     Returns:
         The state directory, ``directory/state``.
     """
-    import shutil
-
     directory = Path(directory)
     tmp, cur, old = directory / "state.tmp", directory / "state", directory / "state.old"
     shutil.rmtree(tmp, ignore_errors=True)

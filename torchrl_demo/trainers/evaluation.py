@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import imageio.v2 as imageio
 import torch
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 __all__ = ["evaluate", "on_env_device", "render_episode", "save_gif"]
 
@@ -107,8 +108,6 @@ def render_episode(env, policy, max_steps: int) -> list:
     Returns:
         A list of ``max_steps + 1`` RGB arrays.
     """
-    from torchrl.envs.utils import step_mdp
-
     policy = on_env_device(policy, env)
     td = env.reset()
     frames = [env.gym_envs[0].render()]
@@ -131,8 +130,6 @@ def save_gif(frames: list, path: str | Path, fps: int = 25) -> Path:
     Returns:
         ``path``.
     """
-    import imageio.v2 as imageio
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     imageio.mimsave(path, frames, duration=1000 / fps)  # imageio's pillow GIF writer takes milliseconds

@@ -7,7 +7,9 @@ in different processes without rewriting the algorithm.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
+from time import perf_counter
 
 import torch
 from tensordict import TensorDictBase
@@ -178,8 +180,6 @@ def update(
     Returns:
         The mean of each loss/metric term over the steps (floats).
     """
-    from time import perf_counter
-
     if num_updates < 0:
         raise ValueError(f"update: num_updates must be >= 0, got {num_updates}.")
     rows = buffer.rows if isinstance(buffer, DemoMixReplayBuffer) else buffer.batch_size
@@ -237,8 +237,6 @@ def sample_batches(
         raise ValueError(f"sample_batches: num_batches must be an int >= 1, got {num_batches!r}.")
     if isinstance(buffer, DemoMixReplayBuffer):
         return buffer.sample(num_batches, keys=keys)
-    import warnings
-
     with warnings.catch_warnings():
         # TorchRL warns whenever sample(n) differs from the buffer's batch_size: here it always does, on purpose
         warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
