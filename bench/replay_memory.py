@@ -34,7 +34,7 @@ which goes first, ``--repeats`` times; medians of process CPU time per cycle and
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -47,11 +47,19 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
+import tyro
 from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.utils import RandomPolicy
 
+import envs  # noqa: F401  (registers FetchStack{N}-v0)
 from torchrl_demo.data import HERSampler, PackedTensorStorage
-from torchrl_demo.envs import SparseGoalReward
+from torchrl_demo.envs import SparseGoalReward, make_fetch_env
+from torchrl_demo.trainers.learning import split_episodes
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout, for bench.her_sampling
+from bench.her_sampling import SAMPLES_PER_WRITE, training_pattern  # noqa: E402
 
 TASKS = ("FetchPickAndPlace-v4", "FetchStack6-v0")
 SHARE_NEXT = ("observation", "desired_goal", "is_success")
@@ -188,13 +196,6 @@ def _bits(t: torch.Tensor) -> torch.Tensor:
 def real_layout(task: str) -> dict:
     """Keys, shapes and dtypes of one flattened collector batch of ``task``, its episode length,
     and how many of its rows a ``SharedNextStorage`` stores once (checks the real data chains)."""
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import RandomPolicy
-
-    import envs  # noqa: F401  registers FetchStack{N}-v0
-    from torchrl_demo.envs import make_fetch_env
-    from torchrl_demo.trainers.learning import split_episodes
-
     env = make_fetch_env(task, num_envs=N_ENVS, seed=0)
     T = int(env.max_episode_steps)
     collector = Collector(
@@ -320,7 +321,7 @@ def memory(layouts: dict, sizes: list[int], tmp: Path) -> None:
             res = {}
             for kind in STORAGES:
                 out = subprocess.run(
-                    [sys.executable, __file__, "--child", str(f), kind, str(size)],
+                    [sys.executable, __file__, CHILD, str(f), kind, str(size)],
                     capture_output=True, text=True, check=False, env={**os.environ, "OMP_NUM_THREADS": "1"},
                 )
                 if out.returncode != 0:
@@ -347,9 +348,6 @@ def memory(layouts: dict, sizes: list[int], tmp: Path) -> None:
 
 # ---------------------------------------------------------------- speed, side by side
 def speed(layout: dict, size: int, batch: int, cycles: int, repeats: int) -> None:
-    sys.path.insert(0, str(Path(__file__).parent))
-    from her_sampling import SAMPLES_PER_WRITE, training_pattern
-
     kinds = ("PackedTensorStorage", "SharedNextStorage")
     buffers, writes = {}, {}
     for kind in kinds:
@@ -398,20 +396,42 @@ def speed(layout: dict, size: int, batch: int, cycles: int, repeats: int) -> Non
     )
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1_000_000], help="buffer sizes of the memory table")
-    parser.add_argument("--speed", action="store_true", help="also time the training pattern, Packed vs the prototype")
-    parser.add_argument("--speed-size", type=int, default=1_000_000)
-    parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--cycles", type=int, default=10, help="training cycles per storage and repeat")
-    parser.add_argument("--repeats", type=int, default=6)
-    parser.add_argument("--child", nargs=3, metavar=("LAYOUT", "STORAGE", "SIZE"), help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.child:
-        child(args.child[0], args.child[1], int(args.child[2]))
+PROG = "python bench/replay_memory.py"
+CHILD = "--child"  # `CHILD LAYOUT STORAGE SIZE`: the memory table's subprocess (memory()), not a user's command line
+
+
+@dataclasses.dataclass
+class Args:
+    """The command line of ``bench/replay_memory.py``."""
+
+    tasks: list[str] = dataclasses.field(default_factory=lambda: list(TASKS))
+    """the tasks whose transition layout is measured"""
+    sizes: list[int] = dataclasses.field(default_factory=lambda: [1_000_000])
+    """buffer sizes of the memory table"""
+    speed: bool = False
+    """also time the training pattern, Packed vs the prototype"""
+    speed_size: int = 1_000_000
+    """buffer size of the speed comparison"""
+    batch: int = 256
+    """rows per sample of the speed comparison"""
+    cycles: int = 10
+    """training cycles per storage and repeat"""
+    repeats: int = 6
+    """repeats of the speed comparison (the order of the storages alternates)"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
+    return tyro.cli(Args, args=argv, prog=PROG, description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == [CHILD]:  # kept out of Args: not a flag of the command line users type
+        layout_file, kind, size = argv[1:]
+        child(layout_file, kind, int(size))
         return
+    args = cli(argv)
     t0 = time.perf_counter()
     torch.set_num_threads(1)
     layouts = {}

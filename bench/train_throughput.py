@@ -38,8 +38,8 @@ env steps and updates it was given.
 
 from __future__ import annotations
 
-import argparse
 import os
+import platform
 import re
 import shlex
 import statistics
@@ -50,10 +50,24 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torchrl
+import tyro
+
+from torchrl_demo.envs.fetch import register_fetch_envs
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # `python bench/train_throughput.py` puts bench/ first, not the checkout
     sys.path.insert(0, str(ROOT))
+
+import recipes.train  # noqa: E402
+from demos.collect import main as collect_demos  # noqa: E402
+from recipes.build import actor_kind  # noqa: E402
+from recipes.presets import default_demo_path  # noqa: E402
 
 TASKS = {"FetchPush-v4": "push", "FetchPickAndPlace-v4": "pick-and-place", "FetchStack3-v0": "stack3"}
 METHODS = ("her", "ours")
@@ -109,10 +123,8 @@ class Entry:
 
 def recipe_config(preset: str, flags: list[str]):
     """``recipes.train.cli([preset, *flags])``, with a flag it refuses named in a :class:`BenchError`."""
-    from recipes.train import cli
-
     try:
-        return cli([preset, *flags])
+        return recipes.train.cli([preset, *flags])
     except SystemExit as err:  # tyro / cli print the reason to stderr first
         raise BenchError(f"recipes.train.cli refused `{preset} {shlex.join(flags)}` (exit {err.code}); see above") from None
 
@@ -132,8 +144,6 @@ def schedule(preset: str, args) -> tuple[int, int]:
 
 
 def demo_path(task: str) -> Path:
-    from recipes.presets import default_demo_path
-
     return ROOT / default_demo_path(task)
 
 
@@ -141,8 +151,6 @@ def ensure_demos(task: str) -> None:
     """Collects the task's default demo set (what the ``ours`` preset would do) before anything is timed."""
     path = demo_path(task)
     if not path.exists():
-        from demos.collect import main as collect_demos
-
         print(f"{path} does not exist: collecting it (100 scripted episodes, seed 0), not timed", flush=True)
         collect_demos(["--task", task, "--episodes", "100", "--seed", "0", "--out", str(path)])
 
@@ -157,8 +165,6 @@ def sb3_settings(cfg, method: str) -> dict:
             problems.append(why)
 
     need(cfg.train.collect, "train.collect=False: SB3 has no offline (demo-only) training")
-    from recipes.build import actor_kind
-
     actor = actor_kind(cfg.env.task, cfg.agent.actor)
     need(actor == "mlp", f"agent.actor={actor}: SB3's peer has MLP actors only")
     need(cfg.agent.actor_lr == cfg.agent.critic_lr,
@@ -205,12 +211,8 @@ def check_work(name: str, cfg, env_steps: int, updates: int) -> None:
 
 
 def run_recipe(entry: Entry) -> Result:
-    import torch
-
-    from recipes.train import main
-
     cfg = recipe_config(entry.preset, entry.flags)  # a fresh config: main must not see a used one
-    summary = main(cfg)
+    summary = recipes.train.main(cfg)
     torch.set_num_threads(entry.sb3["threads"])  # main set it; keep it for whatever runs next
     check_work(f"recipe {entry.preset}", cfg, summary["env_steps"], summary["updates"])
     timing = summary.get("timing")
@@ -225,16 +227,11 @@ def run_recipe(entry: Entry) -> Result:
 
 def build_sb3(task: str, s: dict):
     """``(model, eval_env)``: SB3 DDPG + HerReplayBuffer with settings ``s``, each checked on the built model."""
-    import gymnasium as gym
-    import numpy as np
-    import torch
-    from stable_baselines3 import DDPG
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.noise import NormalActionNoise
-    from stable_baselines3.common.vec_env import DummyVecEnv
-    from stable_baselines3.her import HerReplayBuffer
-
-    from torchrl_demo.envs.fetch import register_fetch_envs
+    from stable_baselines3 import DDPG  # noqa: PLC0415 (optional extra)
+    from stable_baselines3.common.monitor import Monitor  # noqa: PLC0415 (optional extra)
+    from stable_baselines3.common.noise import NormalActionNoise  # noqa: PLC0415 (optional extra)
+    from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: PLC0415 (optional extra)
+    from stable_baselines3.her import HerReplayBuffer  # noqa: PLC0415 (optional extra)
 
     register_fetch_envs()  # gymnasium-robotics' Fetch ids; `import envs` (via recipes) registers stacking
     torch.set_num_threads(s["threads"])
@@ -259,8 +256,7 @@ def build_sb3(task: str, s: dict):
 
 def check_sb3(model, s: dict) -> None:
     """:class:`BenchError` if the built SB3 model does not have the settings it was given."""
-    import torch
-    from stable_baselines3.her import HerReplayBuffer
+    from stable_baselines3.her import HerReplayBuffer  # noqa: PLC0415 (optional extra)
 
     def layers(seq):
         lin = [m.out_features for m in seq if isinstance(m, torch.nn.Linear)]
@@ -304,7 +300,7 @@ def check_sb3(model, s: dict) -> None:
 
 def run_sb3(entry: Entry) -> Result:
     """Per epoch: ``learn`` for an epoch of env steps, then ``evaluate_policy`` of the recipe's episodes."""
-    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.evaluation import evaluate_policy  # noqa: PLC0415 (optional extra)
 
     s, cfg = entry.sb3, entry.cfg
     model, eval_env = build_sb3(entry.task, s)
@@ -434,11 +430,7 @@ def report(entries: list[Entry], ref: str, repeats: int) -> None:
 
 def machine() -> str:
     """The CPU, its cores, the load and the versions, for the record (docs/performance.md asks for them)."""
-    import platform
-
-    import stable_baselines3
-    import torch
-    import torchrl
+    import stable_baselines3  # noqa: PLC0415 (optional extra)
 
     cpu = platform.processor() or "?"
     try:
@@ -451,33 +443,60 @@ def machine() -> str:
             f"torchrl {torchrl.__version__}, stable-baselines3 {stable_baselines3.__version__}")
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    p.add_argument("--skip", nargs="*", default=[], choices=["sb3", "today"], help="entries not to run")
-    size = p.add_mutually_exclusive_group()
-    size.add_argument("--steps", type=int, default=2000,
-                      help="env steps per entry (a multiple of --epochs x the env steps of a cycle: 100 on Fetch, 200 on Stack3)")
-    size.add_argument("--cycles", type=int, help="cycles per epoch on every task, instead of --steps")
-    p.add_argument("--epochs", type=int, default=2, help="epochs per entry (one evaluation each)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of every entry (--train.threads)")
-    p.add_argument("--repeats", type=int, default=1, help="rounds of all entries (the order flips each round)")
-    p.add_argument("--recipe-flags", default="", help='flags appended to every recipe run, e.g. "--train.collector sync"')
-    p.add_argument("--baseline-ref", default="958243d", help="commit of 'today's loop'")
-    p.add_argument("--baseline-flags", default="", help="flags appended to every run of today's loop")
-    p.add_argument("--baseline-python", default=sys.executable,
-                   help="the Python of today's loop (default: this one); e.g. a venv with mujoco < 3.12 if this one has 4.x")
-    args = p.parse_args(argv)
+PROG = "python bench/train_throughput.py"
+Size = tyro.conf.create_mutex_group(required=False, title="entry size (one of)")
+FLAG_STRINGS = ("--recipe-flags", "--baseline-flags")  # their values are command lines: "--train.collector sync"
+
+
+@dataclass
+class Args:
+    """The command line of ``bench/train_throughput.py``."""
+
+    tasks: list[Literal["FetchPush-v4", "FetchPickAndPlace-v4", "FetchStack3-v0"]] = field(default_factory=lambda: list(TASKS))
+    """tasks to run"""
+    methods: list[Literal["her", "ours"]] = field(default_factory=lambda: list(METHODS))
+    """methods to run"""
+    skip: Annotated[tuple[Literal["sb3", "today"], ...], tyro.conf.arg(help_behavior_hint="(default: none)")] = ()
+    """entries not to run"""
+    steps: Annotated[int, Size] = 2000
+    """env steps per entry (a multiple of --epochs x the env steps of a cycle: 100 on Fetch, 200 on Stack3)"""
+    cycles: Annotated[int | None, Size, tyro.conf.arg(metavar="INT")] = None
+    """cycles per epoch on every task, instead of --steps"""
+    epochs: int = 2
+    """epochs per entry (one evaluation each)"""
+    threads: int = 1
+    """torch threads of every entry (--train.threads)"""
+    repeats: int = 1
+    """rounds of all entries (the order flips each round)"""
+    recipe_flags: str = ""
+    """flags appended to every recipe run, one string (e.g. '--train.collector sync')"""
+    baseline_ref: str = "958243d"
+    """commit of 'today's loop'"""
+    baseline_flags: str = ""
+    """flags appended to every run of today's loop, one string"""
+    baseline_python: Annotated[str, tyro.conf.arg(metavar="STR", help_behavior_hint="(default: this one)")] = sys.executable
+    """the Python of today's loop; e.g. a venv with mujoco < 3.12 if this one has 4.x"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``), checked: a bad value exits with status 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    i = 0
+    while i < len(argv) - 1:  # `--recipe-flags "--train.collector sync"`: tyro would read the value as a flag
+        if argv[i] in FLAG_STRINGS:
+            argv[i:i + 2] = [f"{argv[i]}={argv[i + 1]}"]
+        i += 1
+    args = tyro.cli(Args, args=argv, prog=PROG, description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
     for name in ("steps", "cycles", "epochs", "threads", "repeats"):
         value = getattr(args, name)
         if value is not None and value < 1:
-            p.error(f"--{name} {value}: must be >= 1")
+            print(f"{PROG}: error: --{name} {value}: must be >= 1", file=sys.stderr)
+            raise SystemExit(2)
     return args
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
+def main(argv: list[str] | None = None) -> int:
+    args = cli(argv)
     print(machine(), flush=True)
     print(f"torch threads {args.threads}; {args.epochs} epochs per entry; entries: "
           f"{', '.join(k for k in ENTRIES if k not in args.skip)}; {args.repeats} round(s)", flush=True)

@@ -15,7 +15,7 @@ CPU entry with all threads of the same batch size, side by side in one run.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import platform
 import statistics
 import sys
@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import torch
+import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -80,15 +81,42 @@ def measure(device, threads, dtype, agent_rows, demo_rows, updates, repeats, buf
     return statistics.median(rates)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--updates", type=int, default=40, help="updates per timed block (one cycle)")
-    p.add_argument("--repeats", type=int, default=3, help="timed blocks per entry (median)")
-    p.add_argument("--buffer-episodes", type=int, default=2000, help="episodes of 50 steps in the agent buffer")
-    p.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-    args = p.parse_args(argv)
+PROG = "python bench/update_speed.py"
+
+
+@dataclasses.dataclass
+class Args:
+    """The command line of ``bench/update_speed.py``."""
+
+    updates: int = 40
+    """updates per timed block (one cycle)"""
+    repeats: int = 3
+    """timed blocks per entry (median)"""
+    buffer_episodes: int = 2000
+    """episodes of 50 steps in the agent buffer"""
+    devices: list[str] = dataclasses.field(default_factory=lambda: ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    """devices to time"""
+
+
+def cli(argv: list[str] | None = None) -> Args:
+    """The parsed command line (``argv``, default ``sys.argv[1:]``), checked: a bad value exits with status 2."""
+    args = tyro.cli(Args, args=argv, prog=PROG, description=__doc__)
+    problem = None
     if any(d.startswith("cuda") for d in args.devices) and not torch.cuda.is_available():
-        p.error("--devices cuda: no CUDA device here")
+        problem = "--devices cuda: no CUDA device here"
+    elif not args.devices:
+        problem = "--devices: give at least one device"
+    for name in ("updates", "repeats", "buffer_episodes"):
+        if problem is None and getattr(args, name) < 1:
+            problem = f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1"
+    if problem is not None:
+        print(f"{PROG}: error: {problem}", file=sys.stderr)
+        raise SystemExit(2)
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = cli(argv)
     cores = torch.get_num_threads()
     print(f"machine: {platform.processor() or platform.machine()}, {cores} torch threads available, torch {torch.__version__}"
           + (f", GPU {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ", no GPU"))
