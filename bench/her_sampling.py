@@ -128,9 +128,7 @@ def cycling(batches):
 
 
 def setup_ours(size: int, writes: int, gen, storage_cls=PackedTensorStorage):
-    rb = TensorDictReplayBuffer(
-        storage=storage_cls(size), sampler=HERSampler(SparseGoalReward(0.05), k=4), batch_size=BATCH
-    )
+    rb = TensorDictReplayBuffer(storage=storage_cls(size), sampler=HERSampler(SparseGoalReward(0.05), k=4), batch_size=BATCH)
     fill_td_buffer(rb, size, gen, chunk_episodes=2000)
     rb.sample()  # reads the layout of the prefill once
     new = cycling([episodes(N_ENVS, gen) for _ in range(8)])
@@ -173,7 +171,9 @@ def torchrl_full_rewrite(size: int, gen) -> str:
     reward = SparseGoalReward(0.05)
     rb = HERReplayBuffer(
         reward_fn=lambda td: reward(td["next", "achieved_goal"], td["desired_goal"]).unsqueeze(-1),
-        achieved_goal_key=("next", "achieved_goal"), storage=LazyTensorStorage(size), batch_size=BATCH,
+        achieved_goal_key=("next", "achieved_goal"),
+        storage=LazyTensorStorage(size),
+        batch_size=BATCH,
     )
     fill_td_buffer(rb, size, gen, chunk_episodes=N_ENVS)
     rb.sample()
@@ -192,8 +192,13 @@ def setup_sb3(size: int, writes: int, gen):
     gym.register_envs(gymnasium_robotics)
     venv = DummyVecEnv([lambda: gym.make("FetchPush-v4")] * N_ENVS)
     rb = HerReplayBuffer(
-        size, venv.observation_space, venv.action_space, env=venv, n_envs=N_ENVS,
-        n_sampled_goal=4, goal_selection_strategy="future",
+        size,
+        venv.observation_space,
+        venv.action_space,
+        env=venv,
+        n_envs=N_ENVS,
+        n_sampled_goal=4,
+        goal_selection_strategy="future",
     )
     rng = np.random.default_rng(0)
     per_env = rb.buffer_size  # SB3 stores [buffer_size // n_envs, n_envs]

@@ -41,20 +41,25 @@ def make_batches(n: int, batch: int, demo_batch: int, seed: int = 0) -> list[Ten
     rows = batch + demo_batch
     out = []
     for _ in range(n):
-        out.append(TensorDict({
-            "observation": torch.randn(rows, OBS, generator=g),
-            "desired_goal": torch.randn(rows, GOAL, generator=g),
-            "action": torch.rand(rows, ACT, generator=g) * 2 - 1,
-            "is_demo": torch.arange(rows) >= batch,
-            "next": {
-                "observation": torch.randn(rows, OBS, generator=g),
-                "desired_goal": torch.randn(rows, GOAL, generator=g),
-                "reward": -(torch.rand(rows, 1, generator=g) > 0.2).float(),
-                "done": torch.zeros(rows, 1, dtype=torch.bool),
-                "terminated": torch.zeros(rows, 1, dtype=torch.bool),
-                "truncated": torch.zeros(rows, 1, dtype=torch.bool),
-            },
-        }, [rows]))
+        out.append(
+            TensorDict(
+                {
+                    "observation": torch.randn(rows, OBS, generator=g),
+                    "desired_goal": torch.randn(rows, GOAL, generator=g),
+                    "action": torch.rand(rows, ACT, generator=g) * 2 - 1,
+                    "is_demo": torch.arange(rows) >= batch,
+                    "next": {
+                        "observation": torch.randn(rows, OBS, generator=g),
+                        "desired_goal": torch.randn(rows, GOAL, generator=g),
+                        "reward": -(torch.rand(rows, 1, generator=g) > 0.2).float(),
+                        "done": torch.zeros(rows, 1, dtype=torch.bool),
+                        "terminated": torch.zeros(rows, 1, dtype=torch.bool),
+                        "truncated": torch.zeros(rows, 1, dtype=torch.bool),
+                    },
+                },
+                [rows],
+            )
+        )
     return out
 
 
@@ -73,8 +78,15 @@ def adam(params):
 
 def goal_path(hidden, demo_batch):
     _, actor, critic = networks(hidden, 0)
-    loss = GoalDDPGLoss(actor, critic, gamma=GAMMA, lambda_rl=LAMBDA_RL, lambda_bc=1.0 / demo_batch, q_filter=True,
-                        target_range=value_bounds((-1.0, 0.0), GAMMA))  # clipped, as the TorchRL path
+    loss = GoalDDPGLoss(
+        actor,
+        critic,
+        gamma=GAMMA,
+        lambda_rl=LAMBDA_RL,
+        lambda_bc=1.0 / demo_batch,
+        q_filter=True,
+        target_range=value_bounds((-1.0, 0.0), GAMMA),
+    )  # clipped, as the TorchRL path
     optims = [adam(actor.net.parameters()), adam(critic.net.parameters())]
     return loss, optims, loss.update_targets
 
@@ -82,8 +94,14 @@ def goal_path(hidden, demo_batch):
 def torchrl_path(hidden, demo_batch):
     policy, actor, critic = networks(hidden, 0)
     loss, _, updater = torchrl_method_loss(
-        policy, critic, action_low=-torch.ones(ACT), action_high=torch.ones(ACT), gamma=GAMMA,
-        target_range=value_bounds((-1.0, 0.0), GAMMA), lambda_rl=LAMBDA_RL, tau=TAU,
+        policy,
+        critic,
+        action_low=-torch.ones(ACT),
+        action_high=torch.ones(ACT),
+        gamma=GAMMA,
+        target_range=value_bounds((-1.0, 0.0), GAMMA),
+        lambda_rl=LAMBDA_RL,
+        tau=TAU,
     )
     optims = [adam(actor.net.parameters()), adam(critic.net.parameters())]
     return loss, optims, updater.step
@@ -127,8 +145,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = cli(argv)
     torch.set_num_threads(args.threads)
     batches = make_batches(BLOCK, args.batch, args.demo_batch)
-    paths = {"goal": goal_path(tuple(args.hidden), args.demo_batch),
-             "torchrl": torchrl_path(tuple(args.hidden), args.demo_batch)}
+    paths = {"goal": goal_path(tuple(args.hidden), args.demo_batch), "torchrl": torchrl_path(tuple(args.hidden), args.demo_batch)}
     for path in paths.values():  # warm-up (allocator, first-call caches)
         block(*path, batches[:5])
     times = {name: [] for name in paths}
@@ -137,8 +154,10 @@ def main(argv: list[str] | None = None) -> dict:
             times[name].append(block(*path, batches))
     ms = {name: 1e3 * statistics.median(t) / BLOCK for name, t in times.items()}
     ratio = ms["torchrl"] / ms["goal"]
-    print(f"threads={args.threads} batch={args.batch}+{args.demo_batch} hidden={args.hidden} "
-          f"updates per path={len(times['goal']) * BLOCK}")
+    print(
+        f"threads={args.threads} batch={args.batch}+{args.demo_batch} hidden={args.hidden} "
+        f"updates per path={len(times['goal']) * BLOCK}"
+    )
     for name in paths:
         print(f"  {name:8s} {ms[name]:7.2f} ms/update (median over blocks of {BLOCK})")
     print(f"ratio torchrl/goal = {ratio:.2f}")

@@ -97,8 +97,13 @@ def measure_in_process(args) -> dict:
     seeds = SeedTree(args.seed)
     frames = args.envs_per_worker * args.episodes * T
     env = worker_env_fns(args.task, seeds=seeds, num_workers=1, num_envs=args.envs_per_worker)[0]()
-    collector = Collector(env, _policy(args.task, tuple(args.hidden), seeds), frames_per_batch=frames,
-                          total_frames=-1, auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        _policy(args.task, tuple(args.hidden), seeds),
+        frames_per_batch=frames,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
     try:
         batches = iter(collector)
         next(batches)
@@ -152,9 +157,12 @@ def main(argv: list[str] | None = None) -> dict:
 
     torch.set_num_threads(1)
     counts = (1, 2)
-    print(f"{args.task}: {args.envs_per_worker} envs/worker, {args.episodes} episodes/env/batch, {args.batches} "
-          f"timed batches, {args.rounds} rounds, actor {args.hidden}, weight sync {'off' if args.no_weight_sync else 'on'}; "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}", flush=True)
+    print(
+        f"{args.task}: {args.envs_per_worker} envs/worker, {args.episodes} episodes/env/batch, {args.batches} "
+        f"timed batches, {args.rounds} rounds, actor {args.hidden}, weight sync {'off' if args.no_weight_sync else 'on'}; "
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}",
+        flush=True,
+    )
     ray.init(**ray_init_config(None, num_cpus=max(counts) + 1))  # one head for every measurement
     rates: dict[int, list[float]] = {w: [] for w in counts}
     pairs, in_process = [], []
@@ -164,9 +172,12 @@ def main(argv: list[str] | None = None) -> dict:
             for w in order:
                 out = measure_ray(args, w)
                 rates[w].append(out["steps_per_s"])
-                print(f"round {r + 1}: {w} worker(s): {out['steps_per_s']:8.0f} env steps/s "
-                      f"({out['steps_per_s'] / w:.0f} per worker; {out['wall_s']:.1f} s timed, "
-                      f"start + warm-up batch {out['build_s']:.1f} s)", flush=True)
+                print(
+                    f"round {r + 1}: {w} worker(s): {out['steps_per_s']:8.0f} env steps/s "
+                    f"({out['steps_per_s'] / w:.0f} per worker; {out['wall_s']:.1f} s timed, "
+                    f"start + warm-up batch {out['build_s']:.1f} s)",
+                    flush=True,
+                )
             pairs.append(rates[2][-1] / rates[1][-1])
             if args.in_process:
                 out = measure_in_process(args)
@@ -176,8 +187,9 @@ def main(argv: list[str] | None = None) -> dict:
         ray.shutdown()
     med = {w: statistics.median(v) for w, v in rates.items()}
     print(f"\nmedian env steps/s: 1 worker {med[1]:.0f}, 2 workers {med[2]:.0f} ({med[2] / 2:.0f} per worker)")
-    print(f"ratio 2 workers / 1 worker: {med[2] / med[1]:.2f}x (per round: {', '.join(f'{p:.2f}' for p in pairs)}; "
-          "target >= 1.6x)")
+    print(
+        f"ratio 2 workers / 1 worker: {med[2] / med[1]:.2f}x (per round: {', '.join(f'{p:.2f}' for p in pairs)}; target >= 1.6x)"
+    )
     result = {"median": med, "ratio": med[2] / med[1], "pairs": pairs}
     if in_process:
         ip = statistics.median(in_process)

@@ -179,10 +179,7 @@ class SharedNextStorage(PackedTensorStorage):
         """Bytes in use: stored rows, the ring of tails (not the untouched reservation), the index."""
         ring = self._tail_owner.numel()
         rows = {d: self.max_size + (ring if any(d == g for g, _ in self._groups) else 0) for d in self._buffers}
-        return (
-            sum(rows[d] * b.shape[1] * b.element_size() for d, b in self._buffers.items())
-            + self._src.numel() * 4 + ring * 8
-        )
+        return sum(rows[d] * b.shape[1] * b.element_size() for d, b in self._buffers.items()) + self._src.numel() * 4 + ring * 8
 
 
 def _bits(t: torch.Tensor) -> torch.Tensor:
@@ -199,7 +196,10 @@ def real_layout(task: str) -> dict:
     env = make_fetch_env(task, num_envs=N_ENVS, seed=0)
     T = int(env.max_episode_steps)
     collector = Collector(
-        env, RandomPolicy(env.full_action_spec), frames_per_batch=N_ENVS * T, total_frames=N_ENVS * T,
+        env,
+        RandomPolicy(env.full_action_spec),
+        frames_per_batch=N_ENVS * T,
+        total_frames=N_ENVS * T,
         auto_register_policy_transforms=False,
     )
     batch = split_episodes(next(iter(collector)))
@@ -260,7 +260,9 @@ def make_storage(kind: str, size: int):
 
 def make_buffer(kind: str, size: int, batch: int, seed: int = 0) -> TensorDictReplayBuffer:
     return TensorDictReplayBuffer(
-        storage=make_storage(kind, size), sampler=HERSampler(SparseGoalReward(0.05), k=4), batch_size=batch,
+        storage=make_storage(kind, size),
+        sampler=HERSampler(SparseGoalReward(0.05), k=4),
+        batch_size=batch,
         generator=torch.Generator().manual_seed(seed),
     )
 
@@ -305,11 +307,18 @@ def child(layout_file: str, kind: str, size: int) -> None:
     fill(rb, layout, size, torch.Generator().manual_seed(0))
     rb.sample()  # the sampler's layout of every row is built here
     sampler_bytes = sum(t.numel() * t.element_size() for t in (rb.sampler._index.to_end, rb.sampler._index.from_start))
-    print(json.dumps({
-        "storage_bytes": storage_bytes(rb.storage), "sampler_bytes": sampler_bytes, "rows": len(rb.storage),
-        "rss_before_kib": before, "rss_after_kib": rss_kib(),
-        "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,  # KiB on Linux
-    }))
+    print(
+        json.dumps(
+            {
+                "storage_bytes": storage_bytes(rb.storage),
+                "sampler_bytes": sampler_bytes,
+                "rows": len(rb.storage),
+                "rss_before_kib": before,
+                "rss_after_kib": rss_kib(),
+                "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,  # KiB on Linux
+            }
+        )
+    )
 
 
 def memory(layouts: dict, sizes: list[int], tmp: Path) -> None:
@@ -322,7 +331,10 @@ def memory(layouts: dict, sizes: list[int], tmp: Path) -> None:
             for kind in STORAGES:
                 out = subprocess.run(
                     [sys.executable, __file__, CHILD, str(f), kind, str(size)],
-                    capture_output=True, text=True, check=False, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                    capture_output=True,
+                    text=True,
+                    check=False,
+                    env={**os.environ, "OMP_NUM_THREADS": "1"},
                 )
                 if out.returncode != 0:
                     print(f"  {task} {kind} {size}: FAILED\n{out.stderr[-2000:]}")
@@ -387,8 +399,10 @@ def speed(layout: dict, size: int, batch: int, cycles: int, repeats: int) -> Non
     check("after the timed writes and samples")
     m = {kind: {key: statistics.median(v) * 1e3 for key, v in per_kind[kind].items()} for kind in kinds}
     for kind in kinds:
-        print(f"    {kind:<20} median: cycle {m[kind]['cycle']:7.2f} ms, extend {m[kind]['extend']:6.3f} ms, "
-              f"sample {m[kind]['sample']:6.3f} ms")
+        print(
+            f"    {kind:<20} median: cycle {m[kind]['cycle']:7.2f} ms, extend {m[kind]['extend']:6.3f} ms, "
+            f"sample {m[kind]['sample']:6.3f} ms"
+        )
     p, q = m["PackedTensorStorage"], m["SharedNextStorage"]
     print(
         f"    Shared / Packed: cycle {statistics.median(ratios):.3f} (median of repeats; min {min(ratios):.3f}, "

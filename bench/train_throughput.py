@@ -167,8 +167,10 @@ def sb3_settings(cfg, method: str) -> dict:
     need(cfg.train.collect, "train.collect=False: SB3 has no offline (demo-only) training")
     actor = actor_kind(cfg.env.task, cfg.agent.actor)
     need(actor == "mlp", f"agent.actor={actor}: SB3's peer has MLP actors only")
-    need(cfg.agent.actor_lr == cfg.agent.critic_lr,
-         f"agent.actor_lr={cfg.agent.actor_lr} != agent.critic_lr={cfg.agent.critic_lr}: SB3 has one learning rate")
+    need(
+        cfg.agent.actor_lr == cfg.agent.critic_lr,
+        f"agent.actor_lr={cfg.agent.actor_lr} != agent.critic_lr={cfg.agent.critic_lr}: SB3 has one learning rate",
+    )
     need(cfg.agent.weight_decay == 0, f"agent.weight_decay={cfg.agent.weight_decay}: not set on SB3's Adam here")
     need(cfg.explore.noise == "gaussian", f"explore.noise={cfg.explore.noise}: the peer uses SB3's NormalActionNoise")
     need(float(cfg.her.k).is_integer(), f"her.k={cfg.her.k}: SB3's n_sampled_goal is a whole number")
@@ -221,8 +223,9 @@ def run_recipe(entry: Entry) -> Result:
         if missing:
             raise BenchError(f"recipe {entry.preset}: summary['timing'] lacks {missing} (has {sorted(timing)})")
     wall = timing["wall"] if timing is not None else summary["wall_seconds"]
-    return Result(summary["env_steps"], summary["updates"], wall,
-                  evaluation=timing["evaluation"] if timing else None, timing=timing)
+    return Result(
+        summary["env_steps"], summary["updates"], wall, evaluation=timing["evaluation"] if timing else None, timing=timing
+    )
 
 
 def build_sb3(task: str, s: dict):
@@ -241,14 +244,23 @@ def build_sb3(task: str, s: dict):
     space = env.action_space
     sigma = s["noise_scale"] * (space.high - space.low) / 2  # a fraction of the action half-range
     model = DDPG(
-        "MultiInputPolicy", env,
-        learning_rate=s["lr"], buffer_size=s["buffer_size"], learning_starts=0, batch_size=s["batch_size"],
-        tau=s["tau"], gamma=s["gamma"], train_freq=(s["train_freq"], "step"), gradient_steps=s["gradient_steps"],
+        "MultiInputPolicy",
+        env,
+        learning_rate=s["lr"],
+        buffer_size=s["buffer_size"],
+        learning_starts=0,
+        batch_size=s["batch_size"],
+        tau=s["tau"],
+        gamma=s["gamma"],
+        train_freq=(s["train_freq"], "step"),
+        gradient_steps=s["gradient_steps"],
         action_noise=NormalActionNoise(np.zeros(space.shape), sigma),
         replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs={"n_sampled_goal": s["k"], "goal_selection_strategy": s["strategy"]},
         policy_kwargs={"net_arch": list(s["hidden"]), "activation_fn": torch.nn.ReLU, "n_critics": 1},
-        seed=s["seed"], device="cpu", verbose=0,
+        seed=s["seed"],
+        device="cpu",
+        verbose=0,
     )
     check_sb3(model, s)
     return model, eval_env
@@ -274,17 +286,32 @@ def check_sb3(model, s: dict) -> None:
     if critic != [*s["hidden"], 1] or critic_acts != {"ReLU"}:
         problems.append(f"critic layers {critic} {sorted(critic_acts)}, expected {[*s['hidden'], 1]} ReLU")
     got = {
-        "batch_size": model.batch_size, "gamma": model.gamma, "tau": model.tau, "gradient_steps": model.gradient_steps,
-        "train_freq": (model.train_freq.frequency, model.train_freq.unit.value), "n_envs": model.n_envs,
+        "batch_size": model.batch_size,
+        "gamma": model.gamma,
+        "tau": model.tau,
+        "gradient_steps": model.gradient_steps,
+        "train_freq": (model.train_freq.frequency, model.train_freq.unit.value),
+        "n_envs": model.n_envs,
         "lr": (model.actor.optimizer.param_groups[0]["lr"], model.critic.optimizer.param_groups[0]["lr"]),
         "k": getattr(model.replay_buffer, "n_sampled_goal", None),
         "strategy": getattr(getattr(model.replay_buffer, "goal_selection_strategy", None), "name", "").lower(),
-        "threads": torch.get_num_threads(), "policy_delay": model.policy_delay, "target_noise_clip": model.target_noise_clip,
+        "threads": torch.get_num_threads(),
+        "policy_delay": model.policy_delay,
+        "target_noise_clip": model.target_noise_clip,
     }
     want = {
-        "batch_size": s["batch_size"], "gamma": s["gamma"], "tau": s["tau"], "gradient_steps": s["gradient_steps"],
-        "train_freq": (s["train_freq"], "step"), "n_envs": s["n_envs"], "lr": (s["lr"], s["lr"]), "k": s["k"],
-        "strategy": s["strategy"], "threads": s["threads"], "policy_delay": 1, "target_noise_clip": 0.0,
+        "batch_size": s["batch_size"],
+        "gamma": s["gamma"],
+        "tau": s["tau"],
+        "gradient_steps": s["gradient_steps"],
+        "train_freq": (s["train_freq"], "step"),
+        "n_envs": s["n_envs"],
+        "lr": (s["lr"], s["lr"]),
+        "k": s["k"],
+        "strategy": s["strategy"],
+        "threads": s["threads"],
+        "policy_delay": 1,
+        "target_noise_clip": 0.0,
     }
     problems += [f"{k}={got[k]!r}, expected {want[k]!r}" for k in want if got[k] != want[k]]
     if not isinstance(model.replay_buffer, HerReplayBuffer):
@@ -322,16 +349,24 @@ def run_sb3(entry: Entry) -> Result:
 
 def make_worktree(ref: str, parent: Path, python: str) -> Path:
     """A detached ``git worktree`` of ``ref`` under ``parent``, checked to be what its subprocess imports."""
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", f"{ref}^{{commit}}"],
-                            capture_output=True, text=True)
+    commit = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--verify", f"{ref}^{{commit}}"], capture_output=True, text=True
+    )
     if commit.returncode != 0:
         raise BenchError(f"--baseline-ref {ref}: not a commit of {ROOT} ({commit.stderr.strip()})")
     path = parent / f"baseline-{ref}"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), commit.stdout.strip()],
-                   check=True, capture_output=True, text=True)
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), commit.stdout.strip()],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     probe = subprocess.run(
         [python, "-c", "import recipes.train, torchrl_demo; print(recipes.train.__file__); print(torchrl_demo.__file__)"],
-        cwd=path, env=baseline_env(path), capture_output=True, text=True,
+        cwd=path,
+        env=baseline_env(path),
+        capture_output=True,
+        text=True,
     )
     files = probe.stdout.split()
     if probe.returncode != 0 or len(files) != 2 or not all(Path(f).resolve().is_relative_to(path.resolve()) for f in files):
@@ -356,8 +391,10 @@ def run_today(entry: Entry, worktree: Path, flags: list[str], log: Path, python:
     text = log.read_text()
     lines = [m for m in SUMMARY_LINE.finditer(text)]
     if proc.returncode != 0 or not lines:
-        raise BenchError(f"today's loop ({shlex.join(cmd)}) exited {proc.returncode} without its summary line; "
-                         f"its output ends:\n{text[-3000:]}")
+        raise BenchError(
+            f"today's loop ({shlex.join(cmd)}) exited {proc.returncode} without its summary line; "
+            f"its output ends:\n{text[-3000:]}"
+        )
     steps, updates, seconds = (int(g) for g in lines[-1].groups())
     check_work(f"today {entry.preset}", entry.cfg, steps, updates)
     return Result(steps, updates, max(seconds, 0.5), rounding=0.5)
@@ -379,8 +416,10 @@ def report(entries: list[Entry], ref: str, repeats: int) -> None:
     label = {"recipe": "recipe", "sb3": "SB3 DDPG+HER", "today": f"today ({ref})"}
     per = " (median of %d rounds)" % repeats if repeats > 1 else ""
     print(f"\nTHROUGHPUT{per}: env steps/s and updates/s of the training loop (evaluation included; 'no eval' without it)")
-    print(f"  {'task':<22}{'method':<7}{'entry':<24}{'env steps':>10}{'updates':>9}{'wall s':>9}"
-          f"{'steps/s':>9}{'upd/s':>8}{'no eval':>9}   steps/s with S +- 0.5 s (today prints whole seconds)")
+    print(
+        f"  {'task':<22}{'method':<7}{'entry':<24}{'env steps':>10}{'updates':>9}{'wall s':>9}"
+        f"{'steps/s':>9}{'upd/s':>8}{'no eval':>9}   steps/s with S +- 0.5 s (today prints whole seconds)"
+    )
     for e in entries:
         for kind, runs in e.results.items():
             name = label[kind] + (f" b={e.sb3['batch_size']}" if kind == "sb3" else "")
@@ -390,9 +429,11 @@ def report(entries: list[Entry], ref: str, repeats: int) -> None:
             if r.rounding:
                 lo, hi = (median([x.env_steps / (x.wall + d * x.rounding) for x in runs]) for d in (1, -1))
                 err = f"   {lo:.1f} - {hi:.1f}"
-            print(f"  {e.task:<22}{e.method:<7}{name:<24}{r.env_steps:>10}{r.updates:>9}"
-                  f"{median([x.wall for x in runs]):>9.1f}{sps:>9.1f}{median([x.updates_per_s for x in runs]):>8.1f}"
-                  f"{fmt(median([x.steps_per_s_no_eval for x in runs]), '.1f'):>9}{err}")
+            print(
+                f"  {e.task:<22}{e.method:<7}{name:<24}{r.env_steps:>10}{r.updates:>9}"
+                f"{median([x.wall for x in runs]):>9.1f}{sps:>9.1f}{median([x.updates_per_s for x in runs]):>8.1f}"
+                f"{fmt(median([x.steps_per_s_no_eval for x in runs]), '.1f'):>9}{err}"
+            )
     print("\nRATIOS of env steps/s, recipe / peer (per round; median first)")
     for e in entries:
         if "recipe" not in e.results:
@@ -404,8 +445,11 @@ def report(entries: list[Entry], ref: str, repeats: int) -> None:
             target = TARGETS.get((e.task, e.method, peer))
             goal = "" if target is None else f"   target >= {target:g}x: {'met' if median(per_round) >= target else 'NOT met'}"
             rounds = "" if len(per_round) == 1 else " [" + ", ".join(f"{x:.2f}" for x in per_round) + "]"
-            no_eval = [a.steps_per_s_no_eval / b.steps_per_s_no_eval for a, b in zip(e.results["recipe"], e.results[peer])
-                       if a.evaluation is not None and b.evaluation is not None]
+            no_eval = [
+                a.steps_per_s_no_eval / b.steps_per_s_no_eval
+                for a, b in zip(e.results["recipe"], e.results[peer])
+                if a.evaluation is not None and b.evaluation is not None
+            ]
             no_eval = f"   no eval: {median(no_eval):.2f}x" if len(no_eval) == len(per_round) else ""
             print(f"  {e.task:<22}{e.method:<7}recipe / {label[peer]:<16}{median(per_round):6.2f}x{rounds}{goal}{no_eval}")
     print("\nRECIPE wall-time shares (summary['timing'], summed over rounds)")
@@ -439,8 +483,10 @@ def machine() -> str:
     except OSError:
         pass
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    return (f"machine: {cpu}, {os.cpu_count()} cores, load average {load}; torch {torch.__version__}, "
-            f"torchrl {torchrl.__version__}, stable-baselines3 {stable_baselines3.__version__}")
+    return (
+        f"machine: {cpu}, {os.cpu_count()} cores, load average {load}; torch {torch.__version__}, "
+        f"torchrl {torchrl.__version__}, stable-baselines3 {stable_baselines3.__version__}"
+    )
 
 
 PROG = "python bench/train_throughput.py"
@@ -484,7 +530,7 @@ def cli(argv: list[str] | None = None) -> Args:
     i = 0
     while i < len(argv) - 1:  # `--recipe-flags "--train.collector sync"`: tyro would read the value as a flag
         if argv[i] in FLAG_STRINGS:
-            argv[i:i + 2] = [f"{argv[i]}={argv[i + 1]}"]
+            argv[i : i + 2] = [f"{argv[i]}={argv[i + 1]}"]
         i += 1
     args = tyro.cli(Args, args=argv, prog=PROG, description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
     for name in ("steps", "cycles", "epochs", "threads", "repeats"):
@@ -498,8 +544,11 @@ def cli(argv: list[str] | None = None) -> Args:
 def main(argv: list[str] | None = None) -> int:
     args = cli(argv)
     print(machine(), flush=True)
-    print(f"torch threads {args.threads}; {args.epochs} epochs per entry; entries: "
-          f"{', '.join(k for k in ENTRIES if k not in args.skip)}; {args.repeats} round(s)", flush=True)
+    print(
+        f"torch threads {args.threads}; {args.epochs} epochs per entry; entries: "
+        f"{', '.join(k for k in ENTRIES if k not in args.skip)}; {args.repeats} round(s)",
+        flush=True,
+    )
     failed: list[str] = []
     with tempfile.TemporaryDirectory(prefix="train_throughput_") as tmp:
         tmp = Path(tmp)
@@ -511,25 +560,55 @@ def main(argv: list[str] | None = None) -> int:
                 for method in args.methods:
                     preset = f"{TASKS[task]}-{method}"
                     epochs, cycles = schedule(preset, args)
-                    common = ["--train.epochs", str(epochs), "--train.cycles", str(cycles), "--train.threads",
-                              str(args.threads), "--log.no-progress"]
+                    common = [
+                        "--train.epochs",
+                        str(epochs),
+                        "--train.cycles",
+                        str(cycles),
+                        "--train.threads",
+                        str(args.threads),
+                        "--log.no-progress",
+                    ]
                     if method == "ours":
                         common += ["--demo.path", str(demo_path(task))]
-                    e = Entry(task, method, preset, epochs, cycles,
-                              [*common, "--log.tracking-uri", f"sqlite:///{tmp / 'recipe.db'}",
-                               "--log.out-dir", str(tmp / "runs"), *shlex.split(args.recipe_flags)])
+                    e = Entry(
+                        task,
+                        method,
+                        preset,
+                        epochs,
+                        cycles,
+                        [
+                            *common,
+                            "--log.tracking-uri",
+                            f"sqlite:///{tmp / 'recipe.db'}",
+                            "--log.out-dir",
+                            str(tmp / "runs"),
+                            *shlex.split(args.recipe_flags),
+                        ],
+                    )
                     e.cfg = recipe_config(preset, e.flags)
                     given = (e.cfg.train.epochs, e.cfg.train.cycles, e.cfg.train.threads)
                     if given != (epochs, cycles, args.threads):
-                        raise BenchError(f"--recipe-flags {args.recipe_flags!r} change train.epochs/cycles/threads to {given}: "
-                                         "set them with --epochs, --steps or --cycles and --threads (every entry runs them)")
+                        raise BenchError(
+                            f"--recipe-flags {args.recipe_flags!r} change train.epochs/cycles/threads to {given}: "
+                            "set them with --epochs, --steps or --cycles and --threads (every entry runs them)"
+                        )
                     e.sb3 = sb3_settings(e.cfg, method)
-                    e.today_flags = [*common, "--log.tracking-uri", f"sqlite:///{tmp / 'today.db'}",
-                                     "--log.out-dir", str(tmp / "today_runs"), *shlex.split(args.baseline_flags)]
+                    e.today_flags = [
+                        *common,
+                        "--log.tracking-uri",
+                        f"sqlite:///{tmp / 'today.db'}",
+                        "--log.out-dir",
+                        str(tmp / "today_runs"),
+                        *shlex.split(args.baseline_flags),
+                    ]
                     entries.append(e)
                     steps, updates = expected_work(e.cfg)
-                    print(f"  {preset}: {epochs} epochs x {cycles} cycles = {steps} env steps, {updates} updates; "
-                          f"SB3 batch {e.sb3['batch_size']}", flush=True)
+                    print(
+                        f"  {preset}: {epochs} epochs x {cycles} cycles = {steps} env steps, {updates} updates; "
+                        f"SB3 batch {e.sb3['batch_size']}",
+                        flush=True,
+                    )
             if "sb3" not in args.skip:  # the built models too (SB3 may refuse or drop a setting)
                 for e in entries:
                     model, eval_env = build_sb3(e.task, e.sb3)
@@ -551,8 +630,9 @@ def main(argv: list[str] | None = None) -> int:
                             elif kind == "sb3":
                                 r = run_sb3(e)
                             else:
-                                r = run_today(e, worktree, e.today_flags, tmp / f"today_{e.preset}_{round_}.log",
-                                              args.baseline_python)
+                                r = run_today(
+                                    e, worktree, e.today_flags, tmp / f"today_{e.preset}_{round_}.log", args.baseline_python
+                                )
                         except Exception as err:
                             print(f"  -> FAILED: {kind} {e.preset}", flush=True)
                             traceback.print_exc()

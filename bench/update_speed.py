@@ -52,13 +52,15 @@ def episodes(n: int, seed: int) -> TensorDict:
 def setup(device: str, agent_rows: int, demo_rows: int, buffer_episodes: int):
     torch.manual_seed(0)
     reward_fn = SparseGoalReward(0.05)
-    buffer = TensorDictReplayBuffer(storage=PackedTensorStorage(buffer_episodes * T), sampler=HERSampler(reward_fn),
-                                    batch_size=agent_rows)
+    buffer = TensorDictReplayBuffer(
+        storage=PackedTensorStorage(buffer_episodes * T), sampler=HERSampler(reward_fn), batch_size=agent_rows
+    )
     buffer.extend(episodes(buffer_episodes, 1))
     demos = make_demo_buffer(episodes(100, 2), reward_fn, batch_size=max(demo_rows, 1)) if demo_rows else None
     _, actor, critic = make_actor_critic(OBS, GOAL, -torch.ones(ACT), torch.ones(ACT), hidden=(256, 256, 256))
-    loss = GoalDDPGLoss(actor, critic, target_range=(-50.0, 0.0), lambda_rl=1e-3 if demos else 1.0,
-                        lambda_bc=None if demos else 0.0).to(device)
+    loss = GoalDDPGLoss(
+        actor, critic, target_range=(-50.0, 0.0), lambda_rl=1e-3 if demos else 1.0, lambda_bc=None if demos else 0.0
+    ).to(device)
     optim = DDPGOptimizers.adam(loss, actor_lr=1e-3, critic_lr=1e-3)
     return loss, optim, buffer, demos
 
@@ -118,17 +120,20 @@ def cli(argv: list[str] | None = None) -> Args:
 def main(argv: list[str] | None = None) -> int:
     args = cli(argv)
     cores = torch.get_num_threads()
-    print(f"machine: {platform.processor() or platform.machine()}, {cores} torch threads available, torch {torch.__version__}"
-          + (f", GPU {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ", no GPU"))
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {cores} torch threads available, torch {torch.__version__}"
+        + (f", GPU {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ", no GPU")
+    )
     entries = []
     for device in args.devices:
         for dtype in (None, torch.bfloat16):
-            for threads in ((1, cores) if device == "cpu" and cores > 1 else (cores,)):
+            for threads in (1, cores) if device == "cpu" and cores > 1 else (cores,):
                 entries.append((device, threads, dtype))
     print(f"{'batch':>12} {'device':>6} {'threads':>7} {'precision':>9} {'updates/s':>10} {'vs cpu f32 all':>14}")
     for agent_rows, demo_rows in BATCHES:
-        rates = {e: measure(e[0], e[1], e[2], agent_rows, demo_rows, args.updates, args.repeats, args.buffer_episodes)
-                 for e in entries}
+        rates = {
+            e: measure(e[0], e[1], e[2], agent_rows, demo_rows, args.updates, args.repeats, args.buffer_episodes) for e in entries
+        }
         base = rates[("cpu", cores, None)] if ("cpu", cores, None) in rates else None
         for (device, threads, dtype), rate in rates.items():
             name = "bfloat16" if dtype is not None else "float32"

@@ -168,8 +168,16 @@ def record_episode(env, demonstrator, seed: int, render: bool = False) -> tuple[
 
 
 def collect(
-    task: str, episodes: int, *, quality: Quality, seed: int, only_success: bool = False, render: int = 0,
-    progress: bool = True, max_attempts: int | None = None, style: str = "scripted",
+    task: str,
+    episodes: int,
+    *,
+    quality: Quality,
+    seed: int,
+    only_success: bool = False,
+    render: int = 0,
+    progress: bool = True,
+    max_attempts: int | None = None,
+    style: str = "scripted",
 ) -> tuple[TensorDict, dict, list]:
     """Returns ``(episodes [n, T], stats, videos)``; with ``only_success``, failed demos are
     discarded until ``episodes`` successful ones are found (at most ``max_attempts`` tries).
@@ -200,8 +208,7 @@ def collect(
     env.close()
     if len(kept) < episodes:
         raise RuntimeError(
-            f"collect: only {len(kept)} successful demos of {task} in {attempts} attempts; lower --episodes "
-            "or raise the quality."
+            f"collect: only {len(kept)} successful demos of {task} in {attempts} attempts; lower --episodes or raise the quality."
         )
     stats = {"attempts": attempts, "attempt_success_rate": successes / attempts}
     if task in FAILURE_TASKS:  # over all attempts, kept or not
@@ -272,14 +279,18 @@ def cli(argv: list[str] | None = None) -> tuple[Args, Quality]:
     args = tyro.cli(Args, args=argv, prog=PROG, description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
     if args.style == "person":
         if args.task not in PERSON_DEMONSTRATORS:
-            _refuse(f"--style person: no person-like demonstrator for {args.task}; available: "
-                    f"{', '.join(sorted(PERSON_DEMONSTRATORS))}.")
+            _refuse(
+                f"--style person: no person-like demonstrator for {args.task}; available: "
+                f"{', '.join(sorted(PERSON_DEMONSTRATORS))}."
+            )
         if args.quality is not None and not (np.isfinite(args.quality) and 0.0 <= args.quality <= 1.0):
             _refuse(f"--quality must be a number in [0, 1] (1: no imperfections), got {args.quality}.")
         base = DEFAULT_PERSON_QUALITY
     elif args.quality is not None:
-        _refuse("--quality: only with --style person (the scripted style's quality flags are --action-noise, "
-                "--hesitation, --drop, --gain).")
+        _refuse(
+            "--quality: only with --style person (the scripted style's quality flags are --action-noise, "
+            "--hesitation, --drop, --gain)."
+        )
     else:
         base = DEFAULT_QUALITY[args.task]
     # every quality flag given reaches the task's quality; a stacking flag for another task is an error
@@ -300,16 +311,31 @@ def main(argv: list[str] | None = None) -> dict:
     args, quality = cli(argv)
     start = time.perf_counter()
     episodes, stats, videos = collect(
-        args.task, args.episodes, quality=quality, seed=args.seed, only_success=args.only_success,
-        render=args.render, progress=not args.no_progress, style=args.style,
+        args.task,
+        args.episodes,
+        quality=quality,
+        seed=args.seed,
+        only_success=args.only_success,
+        render=args.render,
+        progress=not args.no_progress,
+        style=args.style,
     )
     seconds = time.perf_counter() - start
     name = type(make_demonstrator(args.task, style=args.style)).__name__
-    generator = {"name": f"demos.scripted.{name}", "style": args.style, "quality": quality.to_dict(),
-                 "only_success": args.only_success}
+    generator = {
+        "name": f"demos.scripted.{name}",
+        "style": args.style,
+        "quality": quality.to_dict(),
+        "only_success": args.only_success,
+    }
     meta = save_demo_set(
-        args.out, episodes, task=args.task, generator=generator, seed=args.seed,
-        extra={"collection_seconds": round(seconds, 2), **stats}, overwrite=args.overwrite,
+        args.out,
+        episodes,
+        task=args.task,
+        generator=generator,
+        seed=args.seed,
+        extra={"collection_seconds": round(seconds, 2), **stats},
+        overwrite=args.overwrite,
     )
     out = Path(args.out)
     for i, frames in enumerate(videos):

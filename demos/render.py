@@ -119,8 +119,10 @@ def main(argv: list[str] | None = None) -> dict:
         Path(args.png).parent.mkdir(parents=True, exist_ok=True)
         imageio.imwrite(args.png, np.concatenate(frames, axis=1))
         written["png"] = (args.png, Path(args.png).stat().st_size)
-    print(f"{meta['task']}: episode {i} (success {written['success']}): "
-          + ", ".join(f"{p} ({s / 1e3:.0f} kB)" for key in ("gif", "png") if key in written for p, s in [written[key]]))
+    print(
+        f"{meta['task']}: episode {i} (success {written['success']}): "
+        + ", ".join(f"{p} ({s / 1e3:.0f} kB)" for key in ("gif", "png") if key in written for p, s in [written[key]])
+    )
     return written
 
 

@@ -59,8 +59,9 @@ def cli(argv: list[str] | None = None) -> Args:
     """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
     args = tyro.cli(Args, args=argv, prog="python -m envs.speed", description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
     if args.steps < 1 or args.rounds < 1:
-        print(f"python -m envs.speed: error: --steps and --rounds must be >= 1, got {args.steps}, {args.rounds}.",
-              file=sys.stderr)
+        print(
+            f"python -m envs.speed: error: --steps and --rounds must be >= 1, got {args.steps}, {args.rounds}.", file=sys.stderr
+        )
         raise SystemExit(2)
     return args
 

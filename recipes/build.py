@@ -84,17 +84,33 @@ def actor_kind(task: str, actor: str | None) -> str:
     return "attention" if task in STACK_TASKS and parse_stack_task(task)[0] >= 4 else "mlp"
 
 
-def make_networks(env: EnvBase, *, hidden, norm_eps: float, norm_clip: float, task: str, actor: str | None = None,
-                  critics: int = 1, critic_layer_norm: bool = False):
+def make_networks(
+    env: EnvBase,
+    *,
+    hidden,
+    norm_eps: float,
+    norm_clip: float,
+    task: str,
+    actor: str | None = None,
+    critics: int = 1,
+    critic_layer_norm: bool = False,
+):
     """``(policy, actor, critic)`` sized from ``env``'s specs (observation, goal, action bounds), with the
     actor network :func:`actor_kind` gives for ``task``."""
     obs_spec, action_spec = env.observation_spec_unbatched, env.action_spec_unbatched
     kind = actor_kind(task, actor)
     return make_actor_critic(
-        obs_spec["observation"].shape[-1], obs_spec["desired_goal"].shape[-1],
-        action_spec.space.low, action_spec.space.high, hidden=hidden, norm_eps=norm_eps, norm_clip=norm_clip,
-        actor=kind, n_blocks=parse_stack_task(task)[0] if kind == "attention" else None,
-        critics=critics, critic_layer_norm=critic_layer_norm,
+        obs_spec["observation"].shape[-1],
+        obs_spec["desired_goal"].shape[-1],
+        action_spec.space.low,
+        action_spec.space.high,
+        hidden=hidden,
+        norm_eps=norm_eps,
+        norm_clip=norm_clip,
+        actor=kind,
+        n_blocks=parse_stack_task(task)[0] if kind == "attention" else None,
+        critics=critics,
+        critic_layer_norm=critic_layer_norm,
     )
 
 
@@ -138,8 +154,12 @@ def build(cfg: Config, segment: int = 0) -> Components:
     if cfg.demo.reset_prob > 0:
         with input_error("demo.path", cfg.demo.path):
             demo_reset = DemoStateReset.from_demo_set(
-                cfg.demo.path, p=cfg.demo.reset_prob, task=_demo_task(cfg), seed=seeds.int_seed("demo_reset", segment),
-                num_episodes=cfg.demo.curriculum_demos, curriculum=curriculum_settings(cfg),
+                cfg.demo.path,
+                p=cfg.demo.reset_prob,
+                task=_demo_task(cfg),
+                seed=seeds.int_seed("demo_reset", segment),
+                num_episodes=cfg.demo.curriculum_demos,
+                curriculum=curriculum_settings(cfg),
             )
         if demo_reset.curriculum is not None:
             curriculum = copy.deepcopy(demo_reset.curriculum)
@@ -148,14 +168,23 @@ def build(cfg: Config, segment: int = 0) -> Components:
                     curriculum.load_state_dict(saved["curriculum"])
                 demo_reset.curriculum.load_state_dict(saved["curriculum"])
     env = make_fetch_env(
-        cfg.env.task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
-        seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
+        cfg.env.task,
+        num_envs=cfg.env.num_envs,
+        parallel=cfg.env.parallel,
+        seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment),
+        demo_reset=demo_reset,
     )
-    eval_env = make_fetch_env(cfg.env.task, num_envs=cfg.eval.num_envs,
-                              seed=seeds.env_seeds("eval_env", cfg.eval.num_envs, segment))
+    eval_env = make_fetch_env(
+        cfg.env.task, num_envs=cfg.eval.num_envs, seed=seeds.env_seeds("eval_env", cfg.eval.num_envs, segment)
+    )
     policy, actor, critic = make_networks(
-        env, hidden=cfg.agent.hidden, norm_eps=cfg.agent.norm_eps, norm_clip=cfg.agent.norm_clip,
-        task=cfg.env.task, actor=cfg.agent.actor, critics=cfg.agent.critics,
+        env,
+        hidden=cfg.agent.hidden,
+        norm_eps=cfg.agent.norm_eps,
+        norm_clip=cfg.agent.norm_clip,
+        task=cfg.env.task,
+        actor=cfg.agent.actor,
+        critics=cfg.agent.critics,
         critic_layer_norm=cfg.agent.critic_layer_norm,
     )
     policy.to(cfg.train.device)  # the actor and critic share the normalisers; the critic is moved with the loss
@@ -185,12 +214,17 @@ def build(cfg: Config, segment: int = 0) -> Components:
         bc_reduction=cfg.agent.bc_reduction,
     ).to(cfg.train.device)
     optim = DDPGOptimizers.adam(
-        loss, actor_lr=cfg.agent.actor_lr, critic_lr=cfg.agent.critic_lr, weight_decay=cfg.agent.weight_decay,
+        loss,
+        actor_lr=cfg.agent.actor_lr,
+        critic_lr=cfg.agent.critic_lr,
+        weight_decay=cfg.agent.weight_decay,
         critic_weight_decay=cfg.agent.critic_weight_decay,
     )
     sampler = HERSampler(reward_fn, strategy=cfg.her.strategy, k=cfg.her.k)
     buffer = TensorDictReplayBuffer(
-        storage=PackedTensorStorage(cfg.train.buffer_size), sampler=sampler, batch_size=cfg.train.batch_size,
+        storage=PackedTensorStorage(cfg.train.buffer_size),
+        sampler=sampler,
+        batch_size=cfg.train.batch_size,
         generator=seeds.generator("replay", segment),
     )
     demos = demo_metadata = None
@@ -199,7 +233,11 @@ def build(cfg: Config, segment: int = 0) -> Components:
         with input_error("demo.path", cfg.demo.path):
             check_demo_set_fits(cfg.demo.path, demo_metadata, env)
         demos = make_demo_buffer(
-            episodes, sampler.reward_fn, batch_size=cfg.demo.batch_size, strategy=cfg.her.strategy, k=cfg.her.k,
+            episodes,
+            sampler.reward_fn,
+            batch_size=cfg.demo.batch_size,
+            strategy=cfg.her.strategy,
+            k=cfg.her.k,
             generator=seeds.generator("demo_replay", segment),
         )
         # demos feed the normaliser too, as in baselines
@@ -215,14 +253,32 @@ def build(cfg: Config, segment: int = 0) -> Components:
             )
     # every batch: train.batch_size agent rows, then demo.batch_size HER-relabelled demo rows flagged is_demo;
     # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
-    learn_from = (DemoMixReplayBuffer(buffer, demos, batch_size=cfg.train.batch_size,
-                                      demo_batch_size=cfg.demo.batch_size if demos is not None else 0)
-                  if cfg.train.collect else demos)
+    learn_from = (
+        DemoMixReplayBuffer(
+            buffer, demos, batch_size=cfg.train.batch_size, demo_batch_size=cfg.demo.batch_size if demos is not None else 0
+        )
+        if cfg.train.collect
+        else demos
+    )
     collector = None
     if cfg.train.collect:  # last: its workers start with everything above loaded
         collector = make_collector(cfg, env, explore_policy, seeds, segment, demo_reset)
-    return Components(env, eval_env, policy, explore_policy, loss, optim, sampler, buffer, collector, learn_from,
-                      demos, demo_metadata, curriculum, resumed)
+    return Components(
+        env,
+        eval_env,
+        policy,
+        explore_policy,
+        loss,
+        optim,
+        sampler,
+        buffer,
+        collector,
+        learn_from,
+        demos,
+        demo_metadata,
+        curriculum,
+        resumed,
+    )
 
 
 def keep_dependency_notices() -> None:
@@ -280,26 +336,52 @@ def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: 
     device = torch.device(cfg.train.device)
     if kind == "sync":
         return Collector(
-            env, policy, frames_per_batch=frames, total_frames=total, auto_register_policy_transforms=False,
-            policy_device=device, env_device="cpu", storing_device="cpu",
+            env,
+            policy,
+            frames_per_batch=frames,
+            total_frames=total,
+            auto_register_policy_transforms=False,
+            policy_device=device,
+            env_device="cpu",
+            storing_device="cpu",
         )
     task = _stack_spec(cfg.env.task) if cfg.env.task in STACK_TASKS else cfg.env.task  # workers get the EnvSpec
     if kind == "async":
         make_env = functools.partial(
-            _worker_env, task, num_envs=cfg.env.num_envs, parallel=cfg.env.parallel,
-            seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment), demo_reset=demo_reset,
+            _worker_env,
+            task,
+            num_envs=cfg.env.num_envs,
+            parallel=cfg.env.parallel,
+            seed=seeds.env_seeds("train_env", cfg.env.num_envs, segment),
+            demo_reset=demo_reset,
         )
         return MultiAsyncCollector(
-            [make_env], policy, frames_per_batch=frames, total_frames=total, update_at_each_batch=True,
+            [make_env],
+            policy,
+            frames_per_batch=frames,
+            total_frames=total,
+            update_at_each_batch=True,
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-            auto_register_policy_transforms=False, num_threads=1,
+            auto_register_policy_transforms=False,
+            num_threads=1,
         )
     workers = cfg.ray.workers
     return make_ray_collector(
-        worker_env_fns(task, seeds=seeds, num_workers=workers, num_envs=cfg.env.num_envs, segment=segment,
-                       demo_reset=demo_reset, parallel=cfg.env.parallel),
-        policy, frames_per_batch=frames, total_frames=total, num_workers=workers,
-        episode_frames=frames // workers, address=cfg.ray.address,
+        worker_env_fns(
+            task,
+            seeds=seeds,
+            num_workers=workers,
+            num_envs=cfg.env.num_envs,
+            segment=segment,
+            demo_reset=demo_reset,
+            parallel=cfg.env.parallel,
+        ),
+        policy,
+        frames_per_batch=frames,
+        total_frames=total,
+        num_workers=workers,
+        episode_frames=frames // workers,
+        address=cfg.ray.address,
         explore_seeds=worker_explore_seeds(seeds, workers, segment),
     )
 

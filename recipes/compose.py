@@ -73,8 +73,9 @@ def main(args: Args) -> dict:
         reset = DemoStateReset.from_demo_set(args.demos, p=args.reset_prob, seed=args.seed)
     env = TransformedEnv(base, reset)
     spec, act = base.observation_spec_unbatched, base.action_spec_unbatched
-    policy, actor, critic = make_actor_critic(spec["observation"].shape[-1], spec["desired_goal"].shape[-1],
-                                              act.space.low, act.space.high, hidden=(64, 64))
+    policy, actor, critic = make_actor_critic(
+        spec["observation"].shape[-1], spec["desired_goal"].shape[-1], act.space.low, act.space.high, hidden=(64, 64)
+    )
     reward_fn = base.reward_fn if args.task == "PointGoal" else fetch_reward_fn(args.task)
     sampler = HERSampler(reward_fn)
     agent = TensorDictReplayBuffer(storage=PackedTensorStorage(100_000), sampler=sampler, batch_size=128)
@@ -82,12 +83,25 @@ def main(args: Args) -> dict:
     demos = make_demo_buffer(episodes, reward_fn, batch_size=32)
     update_normalizers(actor, demos.sampler, episodes.reshape(-1))
     mix = DemoMixReplayBuffer(agent, demos, batch_size=128, demo_batch_size=32)
-    explore = TensorDictSequential(policy, GoalExploration(act.space.low, act.space.high, noise="uniform",
-                                                            noise_scale=0.1, random_eps=0.1))
-    collector = Collector(env, explore, frames_per_batch=2 * T, total_frames=args.frames, replay_buffer=agent,
-                          replay_write_mode="trajectory", auto_register_policy_transforms=False)
-    loss, ddpg, target_update = torchrl_method_loss(policy, critic, action_low=act.space.low, action_high=act.space.high,
-                                                    target_range=value_bounds(reward_fn.reward_range, 0.98))
+    explore = TensorDictSequential(
+        policy, GoalExploration(act.space.low, act.space.high, noise="uniform", noise_scale=0.1, random_eps=0.1)
+    )
+    collector = Collector(
+        env,
+        explore,
+        frames_per_batch=2 * T,
+        total_frames=args.frames,
+        replay_buffer=agent,
+        replay_write_mode="trajectory",
+        auto_register_policy_transforms=False,
+    )
+    loss, ddpg, target_update = torchrl_method_loss(
+        policy,
+        critic,
+        action_low=act.space.low,
+        action_high=act.space.high,
+        target_range=value_bounds(reward_fn.reward_range, 0.98),
+    )
     optims = [torch.optim.Adam(net.parameters(), lr=1e-3) for net in (actor.net, critic.net)]
     logger = CSVLogger("compose", log_dir=args.log_dir)
     for i, _ in enumerate(collector):  # each iteration: the collector has written 2 whole episodes

@@ -291,10 +291,20 @@ class Config:
 
 # Options that may differ between a run and its resumption.
 RESUMABLE_CHANGES = (
-    "train.epochs", "train.target_success", "train.state_every", "log.progress", "log.resume", "log.video_every",
-    "log.verbose", "log.preset", "log.keep_state",
+    "train.epochs",
+    "train.target_success",
+    "train.state_every",
+    "log.progress",
+    "log.resume",
+    "log.video_every",
+    "log.verbose",
+    "log.preset",
+    "log.keep_state",
     # where and how it runs, not what it learns: a run may continue on another machine
-    "train.collector", "train.device", "ray.workers", "ray.address",
+    "train.collector",
+    "train.device",
+    "ray.workers",
+    "ray.address",
 )
 
 
@@ -471,8 +481,10 @@ def config_problems(cfg: Config) -> list[str]:
     env, train, demo, agent = cfg.env, cfg.train, cfg.demo, cfg.agent
     if valid("env.task", "env.max_episode_steps") and env.max_episode_steps != max_episode_steps(env.task):
         limit = max_episode_steps(env.task)
-        problems.append(f"{flag('env.max_episode_steps')} {env.max_episode_steps}: {env.task} is truncated after {limit} "
-                        f"steps; set {flag('env.max_episode_steps')} {limit}")
+        problems.append(
+            f"{flag('env.max_episode_steps')} {env.max_episode_steps}: {env.task} is truncated after {limit} "
+            f"steps; set {flag('env.max_episode_steps')} {limit}"
+        )
     per_cycle = ("env.num_envs", "train.episodes_per_env", "env.max_episode_steps", "train.collector", "ray.workers")
     steps = cfg.env_steps_per_cycle() if valid(*per_cycle) else None
     updates = train.updates_per_step * steps if steps is not None and valid("train.updates_per_step") else None
@@ -487,8 +499,7 @@ def config_problems(cfg: Config) -> list[str]:
         )
     if steps is not None and valid("train.collect", "train.buffer_size") and train.collect and train.buffer_size < steps:
         problems.append(
-            f"{flag('train.buffer_size')} {train.buffer_size}: must hold at least one cycle's episodes "
-            f"(>= {steps} transitions)"
+            f"{flag('train.buffer_size')} {train.buffer_size}: must hold at least one cycle's episodes (>= {steps} transitions)"
         )
     bc = agent.lambda_bc is None or agent.lambda_bc > 0  # None: 1/N_D
     if valid("demo.path", "agent.lambda_bc", "train.collect") and demo.path is None and (bc or not train.collect):
@@ -497,8 +508,9 @@ def config_problems(cfg: Config) -> list[str]:
     if valid("demo.path", "demo.collect_missing", "env.task") and demo.path is not None and not Path(demo.path).exists():
         default = default_demo_path(env.task)
         if not (demo.collect_missing and Path(demo.path).resolve() == Path(default).resolve()):
-            hint = (f"; {flag('demo.collect_missing')} makes only the task's default set, {default}"
-                    if demo.collect_missing else "")
+            hint = (
+                f"; {flag('demo.collect_missing')} makes only the task's default set, {default}" if demo.collect_missing else ""
+            )
             problems.append(
                 f"{flag('demo.path')} {demo.path}: does not exist; make it with `python -m demos.collect --task "
                 f"{env.task} --episodes 100 --out {demo.path}`{hint}"
@@ -506,19 +518,23 @@ def config_problems(cfg: Config) -> list[str]:
     if valid("env.task", "env.reward") and env.task in FETCH_TASKS and env.reward != "sparse":
         problems.append(f"{flag('env.reward')} {env.reward}: {env.task} has only the sparse reward (step: stacking tasks)")
     if valid("env.task", "agent.actor") and agent.actor == "attention" and env.task not in STACK_TASKS:
-        problems.append(
-            f"{flag('agent.actor')} attention: attends over the blocks of a stacking task, {env.task} has none"
-        )
-    if valid("demo.reset_prob", "demo.path", "train.collect") and demo.reset_prob > 0 and (
-        demo.path is None or not train.collect
+        problems.append(f"{flag('agent.actor')} attention: attends over the blocks of a stacking task, {env.task} has none")
+    if (
+        valid("demo.reset_prob", "demo.path", "train.collect")
+        and demo.reset_prob > 0
+        and (demo.path is None or not train.collect)
     ):
         why = "set --demo.path" if demo.path is None else "it acts on training episodes (train.collect=False has none)"
         problems.append(f"{flag('demo.reset_prob')} {demo.reset_prob}: resets to demonstration states need demos; {why}")
     if valid("demo.curriculum", "demo.reset_prob") and demo.curriculum == "reverse" and demo.reset_prob == 0:
-        problems.append(f"{flag('demo.curriculum')} reverse: orders resets to demonstration states; set "
-                        f"{flag('demo.reset_prob')} > 0 (the share of training episodes that start from one)")
-    if valid("demo.curriculum", "train.collector", "env.parallel") and demo.curriculum == "reverse" and (
-        train.collector == "ray" or env.parallel
+        problems.append(
+            f"{flag('demo.curriculum')} reverse: orders resets to demonstration states; set "
+            f"{flag('demo.reset_prob')} > 0 (the share of training episodes that start from one)"
+        )
+    if (
+        valid("demo.curriculum", "train.collector", "env.parallel")
+        and demo.curriculum == "reverse"
+        and (train.collector == "ray" or env.parallel)
     ):
         what = f"{flag('train.collector')} ray" if train.collector == "ray" else f"{flag('env.parallel')}"
         problems.append(
@@ -527,8 +543,7 @@ def config_problems(cfg: Config) -> list[str]:
         )
     if valid("log.method", "agent.init_actor") and cfg.log.method == "bc_her" and agent.init_actor is None:
         problems.append(
-            f"{flag('agent.init_actor')}: method bc_her starts from a BC policy: pass --agent.init-actor "
-            "runs/<bc_run_id>/best.pt"
+            f"{flag('agent.init_actor')}: method bc_her starts from a BC policy: pass --agent.init-actor runs/<bc_run_id>/best.pt"
         )
     # her and bc_her train on their own episodes only: a demo set would be replayed without BC (that is
     # no-bc), and the run would still be reported as her / bc_her
@@ -540,9 +555,11 @@ def config_problems(cfg: Config) -> list[str]:
         )
     if valid("agent.init_actor") and agent.init_actor is not None and not Path(agent.init_actor).is_file():
         problems.append(f"{flag('agent.init_actor')} {agent.init_actor}: no checkpoint at {agent.init_actor}")
-    if valid("log.resume", "log.out_dir") and cfg.log.resume is not None and not (
-        Path(cfg.log.out_dir) / cfg.log.resume
-    ).is_dir():
+    if (
+        valid("log.resume", "log.out_dir")
+        and cfg.log.resume is not None
+        and not (Path(cfg.log.out_dir) / cfg.log.resume).is_dir()
+    ):
         problems.append(
             f"{flag('log.resume')} {cfg.log.resume}: no run directory {Path(cfg.log.out_dir) / cfg.log.resume} "
             f"(runs are in {flag('log.out_dir')} {cfg.log.out_dir})"

@@ -66,9 +66,14 @@ def evaluate_checkpoint(
     env = make_fetch_env(task, num_envs=num_envs, parallel=parallel, seed=seeds)
     try:
         policy, actor, critic = make_networks(
-            env, hidden=tuple(config["agent.hidden"]), norm_eps=config["agent.norm_eps"],
-            norm_clip=config["agent.norm_clip"], task=task, actor=config.get("agent.actor"),
-            critics=config.get("agent.critics", 1), critic_layer_norm=config.get("agent.critic_layer_norm", False),
+            env,
+            hidden=tuple(config["agent.hidden"]),
+            norm_eps=config["agent.norm_eps"],
+            norm_clip=config["agent.norm_clip"],
+            task=task,
+            actor=config.get("agent.actor"),
+            critics=config.get("agent.critics", 1),
+            critic_layer_norm=config.get("agent.critic_layer_norm", False),
         )
         try:
             GoalDDPGLoss(actor, critic).load_state_dict(state["loss"])
@@ -79,8 +84,13 @@ def evaluate_checkpoint(
         env.close()
     successes = round(result["success_rate"] * result["episodes"])
     return {
-        **result, "interval": wilson_interval(successes, result["episodes"]), "tasks": tasks, "task": task,
-        "epoch": extra.get("epoch"), "env_steps": extra.get("env_steps"), "updates": extra.get("updates"),
+        **result,
+        "interval": wilson_interval(successes, result["episodes"]),
+        "tasks": tasks,
+        "task": task,
+        "epoch": extra.get("epoch"),
+        "env_steps": extra.get("env_steps"),
+        "updates": extra.get("updates"),
         "offline": config.get("train.collect") is False,
     }
 
@@ -152,8 +162,9 @@ class Args:
 
 def cli(argv: list[str] | None = None) -> Args:
     """The parsed command line (``argv``, default ``sys.argv[1:]``), checked: a bad value exits with status 2."""
-    args = tyro.cli(Args, args=argv, prog="python -m recipes.evaluate", description=__doc__,
-                    config=(tyro.conf.FlagCreatePairsOff,))
+    args = tyro.cli(
+        Args, args=argv, prog="python -m recipes.evaluate", description=__doc__, config=(tyro.conf.FlagCreatePairsOff,)
+    )
     if not args.checkpoints and not args.run:
         print("python -m recipes.evaluate: error: give checkpoint files or --run RUN_ID", file=sys.stderr)
         raise SystemExit(2)

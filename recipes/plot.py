@@ -1,6 +1,6 @@
 """Learning curve of MLflow runs as a PNG: eval/success_rate against env steps.
 
-    python -m recipes.plot RUN_ID [RUN_ID ...] --out docs/curve.png [--tracking-uri sqlite:///mlflow.db]
+python -m recipes.plot RUN_ID [RUN_ID ...] --out docs/curve.png [--tracking-uri sqlite:///mlflow.db]
 """
 
 from __future__ import annotations
@@ -26,9 +26,7 @@ def curve(client: mlflow.MlflowClient, run_id: str, key: str) -> tuple[list[int]
     return [m.step for m in history], [m.value for m in history]
 
 
-def plot_curves(
-    series: dict[str, tuple[list[int], list[float]]], out: str | Path, title: str, xlabel: str = "env steps"
-) -> Path:
+def plot_curves(series: dict[str, tuple[list[int], list[float]]], out: str | Path, title: str, xlabel: str = "env steps") -> Path:
     """Success-rate curves ``{label: (env_steps, values)}`` as a PNG; dotted for ``train/`` series."""
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, (steps, values) in series.items():
@@ -67,7 +65,9 @@ def cli(argv: list[str] | None = None) -> Args:
     if not args.run_ids:
         print("python -m recipes.plot: error: give at least one RUN_ID.", file=sys.stderr)
         raise SystemExit(2)
-    return dataclasses.replace(args, tracking_uri=args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"))
+    return dataclasses.replace(
+        args, tracking_uri=args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db")
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -79,8 +79,9 @@ def ours_baselines(task: str) -> Config:
     """Ours with openai/baselines' ``her`` exploration (Gaussian 0.2, random actions with p = 0.3), the
     defaults the paper's authors' baselines fork kept: the earlier ``ours`` preset (every earlier
     Ours result in docs/results.md ran with it)."""
-    return _with(ours(task), explore={"noise": "gaussian", "noise_scale": 0.2, "random_eps": 0.3},
-                 log={"method": "ours_baselines"})
+    return _with(
+        ours(task), explore={"noise": "gaussian", "noise_scale": 0.2, "random_eps": 0.3}, log={"method": "ours_baselines"}
+    )
 
 
 def no_bc(task: str) -> Config:
@@ -99,13 +100,13 @@ def no_her(task: str) -> Config:
 
 
 def ours_resets(task: str) -> Config:
-    """"Ours, Resets": ours, and half of the training episodes start from a demonstration state with the
+    """ "Ours, Resets": ours, and half of the training episodes start from a demonstration state with the
     demonstration's final achieved goal (the paper resets "some"; --demo.reset-prob); never in evaluation."""
     return _with(ours(task), demo={"reset_prob": 0.5}, log={"method": "ours_resets"})
 
 
 def ours_reverse(task: str) -> Config:
-    """"Ours, Resets" with a reverse curriculum (an extension of the paper, after RFCL): half of the training
+    """ "Ours, Resets" with a reverse curriculum (an extension of the paper, after RFCL): half of the training
     episodes start from a demonstration state, each of the set's first 20 demonstrations at a start step that
     begins a tenth of the episode before its end and moves back by a tenth when 2 of the last 3 episodes from
     it succeeded (--demo.curriculum-*); the other half, and every evaluation, from the env's own reset."""
@@ -113,7 +114,7 @@ def ours_reverse(task: str) -> Config:
 
 
 def bc(task: str) -> Config:
-    """"BC": supervised regression of the demo actions (mean squared error, original goals), offline:
+    """ "BC": supervised regression of the demo actions (mean squared error, original goals), offline:
     no env steps; 20 epochs of 10 cycles of 40 updates on batches of 128 demo rows, evaluated per epoch."""
     return _with(
         ours(task),
@@ -125,7 +126,7 @@ def bc(task: str) -> Config:
 
 
 def bc_her(task: str) -> Config:
-    """"BC+HER": DDPG+HER whose actor starts from a bc run's policy; pass --agent.init-actor
+    """ "BC+HER": DDPG+HER whose actor starts from a bc run's policy; pass --agent.init-actor
     runs/<bc_run_id>/best.pt."""
     return _with(her(task), log={"method": "bc_her"})
 
@@ -189,7 +190,9 @@ def presets() -> dict[str, tuple[str, Config]]:
     for n in STACK_SIZES:
         task = stack_task_id(n)
         for name in STACK_METHODS:
-            out[f"stack{n}-{name}"] = (f"{task} (--env.reward step: {stack_task_id(n, 'step')}): {_DOCS[name]}",
-                                       METHODS[name](task))
+            out[f"stack{n}-{name}"] = (
+                f"{task} (--env.reward step: {stack_task_id(n, 'step')}): {_DOCS[name]}",
+                METHODS[name](task),
+            )
     out["reach-ci"] = ("FetchReach-v4, short run that stops at 90% eval success", reach_ci())
     return out

@@ -20,9 +20,22 @@ from torchrl_demo.trainers import final_step_success
 
 # Options that say where, how long or how visibly a run goes, not what it learns: they do not make a
 # variant (seeds are the repeats of one variant).
-NOT_THE_METHOD = (*RESUMABLE_CHANGES, "train.seed", "train.threads", "train.precision", "log.tracking_uri",
-                  "log.experiment", "log.run_name", "log.method", "log.group", "log.out_dir", "log.preset",
-                  "eval.num_envs", "env.parallel", "demo.collect_missing")
+NOT_THE_METHOD = (
+    *RESUMABLE_CHANGES,
+    "train.seed",
+    "train.threads",
+    "train.precision",
+    "log.tracking_uri",
+    "log.experiment",
+    "log.run_name",
+    "log.method",
+    "log.group",
+    "log.out_dir",
+    "log.preset",
+    "eval.num_envs",
+    "env.parallel",
+    "demo.collect_missing",
+)
 
 
 def variant(cfg: Config) -> str:
@@ -35,8 +48,7 @@ def variant(cfg: Config) -> str:
     if base is None:
         return name
     ref, given = flatten(base), flatten(cfg)
-    changed = [f"{flag(k)} {_flag_value(given[k])}" for k in sorted(given)
-               if k not in NOT_THE_METHOD and given[k] != ref.get(k)]
+    changed = [f"{flag(k)} {_flag_value(given[k])}" for k in sorted(given) if k not in NOT_THE_METHOD and given[k] != ref.get(k)]
     return " ".join([name, *changed])
 
 
@@ -82,8 +94,9 @@ def open_run(cfg: Config, c, uri: str) -> MLflowLogger:
     tracker.set_tags({f"current/{k}": v for k, v in flatten(cfg).items() if k in RESUMABLE_CHANGES and k != "log.resume"})
     if cfg.log.resume:
         saved, given = c.resumed["config"], flatten(cfg)
-        changed = {k: (saved.get(k), given.get(k)) for k in RESUMABLE_CHANGES
-                   if k != "log.resume" and saved.get(k) != given.get(k)}
+        changed = {
+            k: (saved.get(k), given.get(k)) for k in RESUMABLE_CHANGES if k != "log.resume" and saved.get(k) != given.get(k)
+        }
         tracker.log_resume(changed, epoch=c.resumed["epoch"])
         if c.resumed.get("metrics") is not None:
             # killed after saving its state but before logging that epoch: log it now (the logger logs
@@ -91,24 +104,41 @@ def open_run(cfg: Config, c, uri: str) -> MLflowLogger:
             tracker.log_metrics(c.resumed["metrics"], step=metrics_step(cfg, c.resumed["env_steps"], c.resumed["updates"]))
         return tracker
     commit = git_commit()
-    tags = {"method": cfg.log.method, "preset": cfg.log.preset or "custom", "variant": variant(cfg), "task": cfg.env.task,
-            "seed": cfg.train.seed, "git_commit": commit, "precision": resolve_precision(cfg.train.precision, cfg.train.device),
-            # MLflow's own context tags: the UI's Source, Version and User columns
-            "mlflow.source.name": "python -m recipes.train", "mlflow.source.type": "LOCAL",
-            "mlflow.source.git.commit": commit.removesuffix("+dirty"), "mlflow.user": _user()}
+    tags = {
+        "method": cfg.log.method,
+        "preset": cfg.log.preset or "custom",
+        "variant": variant(cfg),
+        "task": cfg.env.task,
+        "seed": cfg.train.seed,
+        "git_commit": commit,
+        "precision": resolve_precision(cfg.train.precision, cfg.train.device),
+        # MLflow's own context tags: the UI's Source, Version and User columns
+        "mlflow.source.name": "python -m recipes.train",
+        "mlflow.source.type": "LOCAL",
+        "mlflow.source.git.commit": commit.removesuffix("+dirty"),
+        "mlflow.user": _user(),
+    }
     if cfg.log.group:
         tags["group"] = cfg.log.group
     meta = c.demo_metadata
     if meta is not None:
-        tags.update(demo_set=cfg.demo.path, demo_success_rate=meta["success_rate"], demo_episodes=meta["num_episodes"],
-                    demo_task=meta["task"], demo_sha256=demo_set_digest(cfg.demo.path))
+        tags.update(
+            demo_set=cfg.demo.path,
+            demo_success_rate=meta["success_rate"],
+            demo_episodes=meta["num_episodes"],
+            demo_task=meta["task"],
+            demo_sha256=demo_set_digest(cfg.demo.path),
+        )
     tracker.set_tags(tags)
     tracker.log_hparams(flatten(cfg))
     if meta is not None:
         tracker.log_artifact(Path(cfg.demo.path) / "metadata.json", "demos")
-        tracker.log_dataset(Path(cfg.demo.path).name, digest=tags["demo_sha256"], source=str(cfg.demo.path),
-                            profile={"task": meta["task"], "episodes": meta["num_episodes"],
-                                     "success_rate": meta["success_rate"]})
+        tracker.log_dataset(
+            Path(cfg.demo.path).name,
+            digest=tags["demo_sha256"],
+            source=str(cfg.demo.path),
+            profile={"task": meta["task"], "episodes": meta["num_episodes"], "success_rate": meta["success_rate"]},
+        )
     config_file = tracker.run_dir / "config.json"
     config_file.write_text(json.dumps(flatten(cfg), indent=1, default=str) + "\n")
     tracker.log_artifact(config_file, "config")
@@ -152,8 +182,20 @@ class EpochStats:
         return out
 
 
-def epoch_metrics(ev: dict, terms: list[dict], stats: EpochStats, timing: dict[str, float], *, epoch: int, env_steps: int,
-                  updates: int, steps_done: int, updates_done: int, elapsed: float, epoch_seconds: float) -> dict:
+def epoch_metrics(
+    ev: dict,
+    terms: list[dict],
+    stats: EpochStats,
+    timing: dict[str, float],
+    *,
+    epoch: int,
+    env_steps: int,
+    updates: int,
+    steps_done: int,
+    updates_done: int,
+    elapsed: float,
+    epoch_seconds: float,
+) -> dict:
     """An epoch's metrics: ``eval/`` (the evaluation ``ev``), ``loss/`` and ``train/`` (the mean of each
     term of the cycles' updates ``terms``, the training episodes' ``stats``), ``time/`` (rates over the
     ``steps_done`` env steps and ``updates_done`` updates of this process's ``elapsed`` seconds; the

@@ -75,8 +75,11 @@ def _reevals(client, run_id: str, final_step: int, best_step: int) -> dict:
     made mid-training or before a resume (another step) does not count, and ``--evaluate-missing``
     redoes it. ``final_step``: the run's last evaluation; ``best_step``: its first best one (best.pt)."""
     out = {}
-    for prefix, name, label, step in (("reeval", "final", "final", final_step), ("reeval", "best", "best", best_step),
-                                      ("reselect", "final", "select_final", final_step)):
+    for prefix, name, label, step in (
+        ("reeval", "final", "final", final_step),
+        ("reeval", "best", "best", best_step),
+        ("reselect", "final", "select_final", final_step),
+    ):
         rate = _at(client, run_id, f"{prefix}/{name}/success_rate", step)
         episodes = _at(client, run_id, f"{prefix}/{name}/episodes", step)
         if rate is not None and episodes:
@@ -110,14 +113,20 @@ def collect_runs(client: mlflow.MlflowClient, group: str | None = None) -> dict[
         # what the run ran (its preset and the flags that change the method, recipes.train.variant), not a
         # tag a user must remember to set; runs from before the variant tag fall back to the method tag
         out[(tags.get("variant") or tags["method"], tags["task"])].append(
-            {"run_id": run.info.run_id, "seed": tags.get("seed", "?"), "name": run.info.run_name,
-             "offline": run.data.params.get("train.collect") == "False",
-             "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
-             "steps": [m.step for m in history], "values": [m.value for m in history],
-             "eval_episodes": [int(sizes.get(m.step, 0)) for m in history],
-             "epochs": [epochs[m.step] for m in history if m.step in epochs] or None, "resumed_at": resumed,
-             "resumed_steps": [m.step for m in history if epochs.get(m.step) in first_after_resume],
-             "reeval": _reevals(client, run.info.run_id, history[-1].step, best_step)}
+            {
+                "run_id": run.info.run_id,
+                "seed": tags.get("seed", "?"),
+                "name": run.info.run_name,
+                "offline": run.data.params.get("train.collect") == "False",
+                "wall_s": ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1000,
+                "steps": [m.step for m in history],
+                "values": [m.value for m in history],
+                "eval_episodes": [int(sizes.get(m.step, 0)) for m in history],
+                "epochs": [epochs[m.step] for m in history if m.step in epochs] or None,
+                "resumed_at": resumed,
+                "resumed_steps": [m.step for m in history if epochs.get(m.step) in first_after_resume],
+                "reeval": _reevals(client, run.info.run_id, history[-1].step, best_step),
+            }
         )
     return {key: _choose_offline_per_seed(rs) for key, rs in out.items()}
 
@@ -133,14 +142,24 @@ def uncounted_runs(client: mlflow.MlflowClient, group: str | None = None) -> lis
             continue
         status = run.info.status
         if status != "FINISHED":
-            why = {"RUNNING": "not finished (running, or killed before it ended)", "FAILED": "failed (crashed)",
-                   "KILLED": "killed"}.get(status, f"status {status}")
+            why = {
+                "RUNNING": "not finished (running, or killed before it ended)",
+                "FAILED": "failed (crashed)",
+                "KILLED": "killed",
+            }.get(status, f"status {status}")
         elif not client.get_metric_history(run.info.run_id, KEY):
             why = f"finished without an {KEY}"
         else:
             continue
-        out.append({"run_id": run.info.run_id, "name": run.info.run_name, "task": tags["task"],
-                    "method": tags.get("variant") or tags["method"], "why": why})
+        out.append(
+            {
+                "run_id": run.info.run_id,
+                "name": run.info.run_name,
+                "task": tags["task"],
+                "method": tags.get("variant") or tags["method"],
+                "why": why,
+            }
+        )
     return out
 
 
@@ -154,7 +173,8 @@ def continuity(epochs: list[int] | None, resumed_at: list[int]) -> str:
     missing = sorted(set(range(1, last + 1)) - set(epochs))
     doubled = sorted({e for e in epochs if epochs.count(e) > 1})
     problems = ([f"missing {', '.join(map(str, missing))}"] if missing else []) + (
-        [f"doubled {', '.join(map(str, doubled))}"] if doubled else [])
+        [f"doubled {', '.join(map(str, doubled))}"] if doubled else []
+    )
     return f"1-{last}{where}: {'; '.join(problems) if problems else 'no gap'}"
 
 
@@ -236,8 +256,9 @@ def _steps_cell(rs: list[dict], min_episodes: int) -> str:
     return " / ".join(cells)
 
 
-def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_episodes: int = 50,
-                 uncounted: list[dict] | None = None) -> list[Path]:
+def write_report(
+    runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_episodes: int = 50, uncounted: list[dict] | None = None
+) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     methods = sorted({m for m, _ in runs})
     tasks = sorted({t for _, t in runs})
@@ -256,10 +277,14 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
     for task in tasks:
         # stacking: a column of the final policies' blocks at their goals, where recipes.evaluate logged them
         with_blocks = any("final_blocks" in r["reeval"] for m in methods for r in runs.get((m, task), []))
-        lines += ["", f"## {task}", "",
-                  "| method | seeds | env steps | final (re-evaluated) | best.pt (re-evaluated) | steps to 0.5 / 0.8 / 0.9 "
-                  "| best epoch (noisy) |" + (" blocks at goal, final (median) |" if with_blocks else ""),
-                  "|---|---|---|---|---|---|---|" + ("---|" if with_blocks else "")]
+        lines += [
+            "",
+            f"## {task}",
+            "",
+            "| method | seeds | env steps | final (re-evaluated) | best.pt (re-evaluated) | steps to 0.5 / 0.8 / 0.9 "
+            "| best epoch (noisy) |" + (" blocks at goal, final (median) |" if with_blocks else ""),
+            "|---|---|---|---|---|---|---|" + ("---|" if with_blocks else ""),
+        ]
         sizes = {m: sorted({n for r in runs.get((m, task), []) for n in r["eval_episodes"]}) for m in methods}
         for method in methods:
             rs = runs.get((method, task), [])
@@ -278,14 +303,19 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
             blocks = ""
             if with_blocks:
                 have = [r["reeval"]["final_blocks"] for r in rs if "final_blocks" in r["reeval"]]
-                blocks = (f" {statistics.median(have):.2f} ({len(have)} of {len(rs)} runs) |" if have else " n/a |")
-            lines.append(f"| {method} | {len(rs)} | {budget} | {_headline(rs, 'final')} | {_headline(rs, 'best')} | {steps} "
-                         f"| {noisy:.2f} |{blocks}")
+                blocks = f" {statistics.median(have):.2f} ({len(have)} of {len(rs)} runs) |" if have else " n/a |"
+            lines.append(
+                f"| {method} | {len(rs)} | {budget} | {_headline(rs, 'final')} | {_headline(rs, 'best')} | {steps} "
+                f"| {noisy:.2f} |{blocks}"
+            )
         varied = {m: s for m, s in sizes.items() if s}
         if len({tuple(s) for s in varied.values()}) > 1:
-            lines += ["", "Per-epoch evaluation sizes differ between methods ("
-                      + ", ".join(f"{m}: {'/'.join(map(str, s))}" for m, s in varied.items())
-                      + " episodes); the smoothing pools the same number of episodes for all."]
+            lines += [
+                "",
+                "Per-epoch evaluation sizes differ between methods ("
+                + ", ".join(f"{m}: {'/'.join(map(str, s))}" for m, s in varied.items())
+                + " episodes); the smoothing pools the same number of episodes for all.",
+            ]
     lines += [
         "",
         "## Runs",
@@ -309,8 +339,10 @@ def write_report(runs: dict[tuple[str, str], list[dict]], out: Path, *, smooth_e
             )
     if uncounted:
         lines += ["", "## Runs not counted", "", "| method | task | run name | run id | why |", "|---|---|---|---|---|"]
-        lines += [f"| {r['method']} | {r['task']} | {r['name']} | `{r['run_id']}` | {r['why']} |"
-                  for r in sorted(uncounted, key=lambda r: (r["task"], r["method"], r["name"] or ""))]
+        lines += [
+            f"| {r['method']} | {r['task']} | {r['name']} | `{r['run_id']}` | {r['why']} |"
+            for r in sorted(uncounted, key=lambda r: (r["task"], r["method"], r["name"] or ""))
+        ]
     files = [out / "report.md"]
     for task in tasks:
         fig, ax = plt.subplots(figsize=(6, 4))
@@ -402,8 +434,7 @@ class Args:
 
 def cli(argv: list[str] | None = None) -> Args:
     """The parsed command line (``argv``, default ``sys.argv[1:]``)."""
-    args = tyro.cli(Args, args=argv, prog="python -m recipes.report", description=__doc__,
-                    config=(tyro.conf.FlagCreatePairsOff,))
+    args = tyro.cli(Args, args=argv, prog="python -m recipes.report", description=__doc__, config=(tyro.conf.FlagCreatePairsOff,))
     uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
     return dataclasses.replace(args, tracking_uri=uri)
 
@@ -418,8 +449,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         n = evaluate_missing(client, runs, out_dir=args.out_dir, episodes=args.episodes, tracking_uri=args.tracking_uri)
         print(f"re-evaluated {n} checkpoints")
         runs = collect_runs(client, args.group)  # offline choices may change with the new selection results
-    files = write_report(runs, Path(args.out), smooth_episodes=args.smooth_episodes,
-                         uncounted=uncounted_runs(client, args.group))
+    files = write_report(runs, Path(args.out), smooth_episodes=args.smooth_episodes, uncounted=uncounted_runs(client, args.group))
     exp = client.get_experiment_by_name("reports")
     exp_id = exp.experiment_id if exp is not None else client.create_experiment("reports")
     report_run = client.create_run(exp_id, run_name="report")

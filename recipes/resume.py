@@ -10,11 +10,25 @@ from torchrl_demo.trainers import find_training_state, read_checkpoint
 
 # Options added after runs were saved, with the values those runs ran with: a run saved before an
 # option existed is resumed as if it had been given that value.
-ADDED_OPTIONS = {"train.collector": "sync", "train.device": "cpu", "train.precision": "float32", "ray.workers": 2,
-                 "ray.address": None, "agent.critic_weight_decay": None, "agent.critics": 1,
-                 "agent.critic_layer_norm": False, "agent.q_filter_margin": 0.0, "demo.curriculum": "uniform",
-                 "demo.curriculum_demos": None, "demo.curriculum_step": None, "demo.curriculum_window": 3,
-                 "demo.curriculum_threshold": 0.6, "log.verbose": False, "log.preset": None, "log.keep_state": True}
+ADDED_OPTIONS = {
+    "train.collector": "sync",
+    "train.device": "cpu",
+    "train.precision": "float32",
+    "ray.workers": 2,
+    "ray.address": None,
+    "agent.critic_weight_decay": None,
+    "agent.critics": 1,
+    "agent.critic_layer_norm": False,
+    "agent.q_filter_margin": 0.0,
+    "demo.curriculum": "uniform",
+    "demo.curriculum_demos": None,
+    "demo.curriculum_step": None,
+    "demo.curriculum_window": 3,
+    "demo.curriculum_threshold": 0.6,
+    "log.verbose": False,
+    "log.preset": None,
+    "log.keep_state": True,
+}
 
 
 def read_resume_state(cfg: Config) -> dict | None:
@@ -52,6 +66,7 @@ def check_resumable(saved: dict, given: dict) -> None:
 def saved_config(args: list[str]) -> Config:
     """The config a run saved with its resumable state, for ``--log.resume RUN_ID`` given without a
     preset (``--log.out-dir`` read from ``args`` too)."""
+
     def value(name: str, default: str | None = None) -> str | None:
         for i, a in enumerate(args):
             if a == name and i + 1 < len(args):

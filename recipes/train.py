@@ -90,9 +90,19 @@ def _train(cfg: Config, c: Components) -> dict:
                 updates += cfg.updates_per_cycle()
             ev = _evaluate(cfg, c, timing)
             elapsed = time.perf_counter() - start
-            metrics = epoch_metrics(ev, terms, stats, timing, epoch=epoch, env_steps=env_steps, updates=updates,
-                                    steps_done=env_steps - steps_at_start, updates_done=updates - updates_at_start,
-                                    elapsed=elapsed, epoch_seconds=time.perf_counter() - t_epoch)
+            metrics = epoch_metrics(
+                ev,
+                terms,
+                stats,
+                timing,
+                epoch=epoch,
+                env_steps=env_steps,
+                updates=updates,
+                steps_done=env_steps - steps_at_start,
+                updates_done=updates - updates_at_start,
+                elapsed=elapsed,
+                epoch_seconds=time.perf_counter() - t_epoch,
+            )
             if c.curriculum is not None:
                 schedule = c.curriculum.stats()
                 metrics.update({"train/curriculum_remaining": schedule["remaining"], "train/curriculum_done": schedule["done"]})
@@ -104,8 +114,10 @@ def _train(cfg: Config, c: Components) -> dict:
             _save(cfg, c, tracker, ckpt, extra, metrics, improved=improved, last=last)  # state first, then metrics
             tracker.log_metrics(metrics, step=metrics_step(cfg, env_steps, updates))
             if video_env is not None and ((epoch + 1) % cfg.log.video_every == 0 or last):
-                gif = save_gif(render_episode(video_env, c.policy, cfg.env.max_episode_steps),
-                               tracker.run_dir / "videos" / f"epoch_{epoch + 1:04d}.gif")
+                gif = save_gif(
+                    render_episode(video_env, c.policy, cfg.env.max_episode_steps),
+                    tracker.run_dir / "videos" / f"epoch_{epoch + 1:04d}.gif",
+                )
                 tracker.log_artifact(gif, "videos")
             bar.set_postfix(success=f"{ev['success_rate']:.2f}", steps=env_steps, sps=f"{metrics['time/steps_per_second']:.0f}")
             if stop:
@@ -158,8 +170,9 @@ def _learn(cfg: Config, c: Components, autocast, timing: dict) -> dict:
     """train.updates_per_step x the cycle's env steps gradient steps on relabelled batches (+ N_D demo rows),
     then one target update; the sync collector's workers then get the new weights (async: the collector
     sends them itself when it hands over the next batch, see recipes.build.make_collector)."""
-    terms = update(c.loss, c.optim, c.learn_from, cfg.updates_per_cycle(), device=cfg.train.device, autocast=autocast,
-                   timing=timing)
+    terms = update(
+        c.loss, c.optim, c.learn_from, cfg.updates_per_cycle(), device=cfg.train.device, autocast=autocast, timing=timing
+    )
     if c.collector is not None and cfg.train.collector != "async":
         c.collector.update_policy_weights_()
     return terms
@@ -182,9 +195,17 @@ def _evaluate_start(cfg: Config, c: Components, tracker, best_file: Path, timing
     save_policy(best_file.with_name("best_policy.pt"), c.policy)
     for file in (best_file, best_file.with_name("best_policy.pt")):
         tracker.log_artifact(file, "checkpoints")
-    tracker.log_metrics({"eval/success_rate": ev["success_rate"], "eval/return": ev["return"],
-                         "eval/episodes": ev["episodes"], "train/env_steps": 0, "train/updates": 0,
-                         **({"eval/blocks_at_goal": ev["blocks_at_goal"]} if "blocks_at_goal" in ev else {})}, step=0)
+    tracker.log_metrics(
+        {
+            "eval/success_rate": ev["success_rate"],
+            "eval/return": ev["return"],
+            "eval/episodes": ev["episodes"],
+            "train/env_steps": 0,
+            "train/updates": 0,
+            **({"eval/blocks_at_goal": ev["blocks_at_goal"]} if "blocks_at_goal" in ev else {}),
+        },
+        step=0,
+    )
     return ev["success_rate"]
 
 
@@ -204,8 +225,13 @@ def _save(cfg: Config, c: Components, tracker, ckpt: Path, extra: dict, metrics:
     for file in files:
         tracker.log_artifact(file, "checkpoints")
     if cfg.train.state_every and ((extra["epoch"]) % cfg.train.state_every == 0 or last):
-        save_training_state(tracker.run_dir, loss=c.loss, optim=c.optim, buffer=c.buffer if cfg.train.collect else None,
-                            extra={**extra, "metrics": metrics})
+        save_training_state(
+            tracker.run_dir,
+            loss=c.loss,
+            optim=c.optim,
+            buffer=c.buffer if cfg.train.collect else None,
+            extra={**extra, "metrics": metrics},
+        )
 
 
 def _extra(cfg: Config, epoch: int, env_steps: int, updates: int, best: float) -> dict:
@@ -263,7 +289,7 @@ if __name__ == "__main__":
         f"(best {summary['best_success']:.3f}) after {summary['env_steps']} env steps, "
         f"{summary['updates']} updates, {summary['wall_seconds']:.0f} s"
     )
-    store = uri[len("sqlite:///"):] if uri.startswith("sqlite:///") else None
+    store = uri[len("sqlite:///") :] if uri.startswith("sqlite:///") else None
     if store is not None:
         mlflow_bin = os.path.join(os.path.dirname(sys.executable), "mlflow")
         print(f"Browse it: {mlflow_bin} ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000")

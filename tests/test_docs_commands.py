@@ -161,7 +161,7 @@ def _inputs_stand_in():
 
 def _run_sh_default_train_args() -> list[str]:
     """The preset and flags `bash run.sh train` uses when given none (read from run.sh itself)."""
-    m = re.search(r'if \[ \$# -eq 0 \]; then set -- (.+?); fi', (ROOT / "run.sh").read_text())
+    m = re.search(r"if \[ \$# -eq 0 \]; then set -- (.+?); fi", (ROOT / "run.sh").read_text())
     assert m, "run.sh: no default for 'train' found"
     return shlex.split(m.group(1))
 
@@ -250,8 +250,19 @@ def test_inline_synopses_are_only_synopses():
 
 @pytest.mark.parametrize(
     "module",
-    sorted({"recipes.train", "recipes.sync", "recipes.evaluate", "recipes.report", "recipes.plot", "demos.collect",
-            "demos.render", "demos.env_speed", "envs.speed"}),
+    sorted(
+        {
+            "recipes.train",
+            "recipes.sync",
+            "recipes.evaluate",
+            "recipes.report",
+            "recipes.plot",
+            "demos.collect",
+            "demos.render",
+            "demos.env_speed",
+            "envs.speed",
+        }
+    ),
 )
 def test_help_exits_cleanly(module, capsys):
     argv = ["python", "-m", module, *(["push-her"] if module == "recipes.train" else []), "--help"]

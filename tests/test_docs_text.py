@@ -13,8 +13,11 @@ DIARY = re.compile(r"\bsessions?\b|\bissue \d+", re.IGNORECASE)
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_docs_hold_no_absolute_machine_path_and_no_diary(path):
-    bad = [f"{path.relative_to(ROOT)}:{n}: {line.strip()[:120]}" for n, line in enumerate(path.read_text().splitlines(), 1)
-           if ABSOLUTE.search(line) or DIARY.search(line)]
+    bad = [
+        f"{path.relative_to(ROOT)}:{n}: {line.strip()[:120]}"
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if ABSOLUTE.search(line) or DIARY.search(line)
+    ]
     assert not bad, "\n".join(bad)
 
 

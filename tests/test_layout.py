@@ -27,8 +27,16 @@ def test_library_never_imports_top_level_folders():
 def test_public_api_is_declared():
     import importlib
 
-    for name in ["torchrl_demo.collectors", "torchrl_demo.data", "torchrl_demo.envs", "torchrl_demo.modules",
-                 "torchrl_demo.objectives", "torchrl_demo.record", "torchrl_demo.testing", "torchrl_demo.trainers"]:
+    for name in [
+        "torchrl_demo.collectors",
+        "torchrl_demo.data",
+        "torchrl_demo.envs",
+        "torchrl_demo.modules",
+        "torchrl_demo.objectives",
+        "torchrl_demo.record",
+        "torchrl_demo.testing",
+        "torchrl_demo.trainers",
+    ]:
         module = importlib.import_module(name)
         assert module.__all__, name
         for symbol in module.__all__:

@@ -68,7 +68,10 @@ class Setup:
 
     def env(self, num_envs: int) -> PointGoalEnv:
         return PointGoalEnv(
-            num_envs=num_envs, dim=self.dim, max_steps=self.max_steps, step_size=self.step_size,
+            num_envs=num_envs,
+            dim=self.dim,
+            max_steps=self.max_steps,
+            step_size=self.step_size,
             threshold=self.threshold,
         )
 
@@ -84,8 +87,12 @@ def loss_options(setup: Setup, method: str, reward_range: tuple[float, float]) -
         "no_bc": dict(lambda_rl=1.0, lambda_bc=0.0, q_filter=False),
     }[method]
     return dict(
-        gamma=setup.gamma, target_range=value_bounds(reward_range, setup.gamma), action_l2=setup.action_l2,
-        polyak=setup.polyak, bc_reduction="sum", **weights,
+        gamma=setup.gamma,
+        target_range=value_bounds(reward_range, setup.gamma),
+        action_l2=setup.action_l2,
+        polyak=setup.polyak,
+        bc_reduction="sum",
+        **weights,
     )
 
 
@@ -106,7 +113,11 @@ def train(
     obs_dim = env.observation_spec_unbatched["observation"].shape[-1]
     policy, actor, critic = make_actor_critic(obs_dim, setup.dim, low, high, hidden=setup.hidden)
     exploration = GoalExploration(
-        low, high, noise="gaussian", noise_scale=setup.noise_scale, random_eps=setup.random_eps,
+        low,
+        high,
+        noise="gaussian",
+        noise_scale=setup.noise_scale,
+        random_eps=setup.random_eps,
         generator=seeds.generator("explore"),
     )
     explore_policy = TensorDictSequential(policy, exploration)
@@ -114,14 +125,20 @@ def train(
     optim = DDPGOptimizers.adam(loss, actor_lr=setup.lr, critic_lr=setup.lr)
     sampler = HERSampler(env.reward_fn, strategy="future", k=k)
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(setup.cycles * setup.num_envs * setup.max_steps), sampler=sampler,
-        batch_size=setup.batch_size, generator=seeds.generator("replay"),
+        storage=LazyTensorStorage(setup.cycles * setup.num_envs * setup.max_steps),
+        sampler=sampler,
+        batch_size=setup.batch_size,
+        generator=seeds.generator("replay"),
     )
     demos, demo_rows = None, 0
     if method in ("ours", "no_bc"):
         episodes = collect_point_demos(setup.env(setup.num_demos), seed=seeds.int_seed("demos"))
         demos = make_demo_buffer(
-            episodes, env.reward_fn, batch_size=setup.demo_batch_size, strategy="future", k=k,
+            episodes,
+            env.reward_fn,
+            batch_size=setup.demo_batch_size,
+            strategy="future",
+            k=k,
             generator=seeds.generator("demo_replay"),
         )
         demo_rows = setup.demo_batch_size

@@ -62,9 +62,7 @@ DEFAULT_QUALITY = {**fetch.DEFAULT_QUALITY, **stack.DEFAULT_QUALITY}
 STYLES = ("scripted", "person")
 
 
-def make_demonstrator(
-    task: str, quality: Quality | None = None, seed: int = 0, style: str = "scripted"
-) -> ScriptedDemonstrator:
+def make_demonstrator(task: str, quality: Quality | None = None, seed: int = 0, style: str = "scripted") -> ScriptedDemonstrator:
     """The demonstrator of ``task`` in ``style``: ``"scripted"`` (``quality`` defaults to
     ``DEFAULT_QUALITY[task]``) or ``"person"`` (Push, Slide, PickAndPlace; ``quality`` a
     :class:`PersonQuality`, default ``DEFAULT_PERSON_QUALITY``)."""

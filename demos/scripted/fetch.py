@@ -123,9 +123,7 @@ class SlideDemonstrator(ScriptedDemonstrator):
 
 
 # task -> demonstrator class
-DEMONSTRATORS = {
-    cls.task: cls for cls in (ReachDemonstrator, PushDemonstrator, PickAndPlaceDemonstrator, SlideDemonstrator)
-}
+DEMONSTRATORS = {cls.task: cls for cls in (ReachDemonstrator, PushDemonstrator, PickAndPlaceDemonstrator, SlideDemonstrator)}
 
 # Default quality per task: imperfect like the paper's VR demos. Success of 100 demos (--seed
 # 0), measured with demos/collect.py: Reach 1.00, Push ~0.73, PickAndPlace ~0.87, Slide ~0.04

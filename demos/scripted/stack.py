@@ -118,8 +118,7 @@ class StackDemonstrator(ScriptedDemonstrator):
     def _split(self, obs: np.ndarray, goal: np.ndarray):
         if obs.shape != (self.obs_dim,):
             raise ValueError(
-                f"StackDemonstrator({self.n_blocks} blocks): observation must have shape ({self.obs_dim},), got "
-                f"{obs.shape}."
+                f"StackDemonstrator({self.n_blocks} blocks): observation must have shape ({self.obs_dim},), got {obs.shape}."
             )
         if goal.shape != (3 * self.n_blocks,):
             raise ValueError(

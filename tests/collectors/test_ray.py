@@ -102,8 +102,9 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
     references = []
     for w in range(WORKERS):
         ref_policy = copy.deepcopy(learner_policy)
-        ref = Collector(env_fns[w](), ref_policy, frames_per_batch=FRAMES // WORKERS, total_frames=-1,
-                        auto_register_policy_transforms=False)
+        ref = Collector(
+            env_fns[w](), ref_policy, frames_per_batch=FRAMES // WORKERS, total_frames=-1, auto_register_policy_transforms=False
+        )
         # seeded after the collector is built (its construction runs the policy once), as make_ray_collector does
         ref_policy[1].generator = torch.Generator().manual_seed(explore_seeds[w])
         references.append((ref_policy, ref))
@@ -111,12 +112,18 @@ def test_two_workers_every_episode_once_own_streams_and_fresh_weights(ray_down):
     loss = GoalDDPGLoss(actor, critic, gamma=0.98, target_range=value_bounds(reward_fn.reward_range, 0.98), lambda_bc=0.0)
     optim = DDPGOptimizers.adam(loss, actor_lr=1e-2, critic_lr=1e-2)  # large steps: 10 of them move the actions
     sampler = HERSampler(reward_fn, strategy="future", k=4)
-    buffer = TensorDictReplayBuffer(storage=PackedTensorStorage(10_000), sampler=sampler, batch_size=64,
-                                    generator=torch.Generator().manual_seed(0))
+    buffer = TensorDictReplayBuffer(
+        storage=PackedTensorStorage(10_000), sampler=sampler, batch_size=64, generator=torch.Generator().manual_seed(0)
+    )
 
     collector = make_ray_collector(
-        env_fns, learner_policy, frames_per_batch=FRAMES, total_frames=FRAMES * BATCHES, num_workers=WORKERS,
-        episode_frames=N_ENVS * T, explore_seeds=explore_seeds,
+        env_fns,
+        learner_policy,
+        frames_per_batch=FRAMES,
+        total_frames=FRAMES * BATCHES,
+        num_workers=WORKERS,
+        episode_frames=N_ENVS * T,
+        explore_seeds=explore_seeds,
     )
     assert ray.is_initialized() and ray.cluster_resources().get("CPU") == WORKERS + 1
     assert len(ray.nodes()) == 1  # a head of its own on this machine, not a cluster found elsewhere

@@ -51,8 +51,9 @@ def test_round_trip_is_identical(tmp_path):
 
 def test_wrong_task(tmp_path):
     save(tmp_path / "set")
-    with pytest.raises(DemoSetError,
-                       match=r"metadata.json: demos of task 'FetchPush-v4', but they are used with 'FetchSlide-v4'"):
+    with pytest.raises(
+        DemoSetError, match=r"metadata.json: demos of task 'FetchPush-v4', but they are used with 'FetchSlide-v4'"
+    ):
         load_demo_set(tmp_path / "set", task="FetchSlide-v4")
 
 

@@ -327,7 +327,9 @@ def test_torchrl_style_reward_fn_of_a_tensordict_gives_the_same_rewards():
     batches = []
     for fn in (reward, reward_of_td):
         rb = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(200), sampler=HERSampler(fn), batch_size=2048,
+            storage=LazyTensorStorage(200),
+            sampler=HERSampler(fn),
+            batch_size=2048,
             generator=torch.Generator().manual_seed(0),
         )
         rb.extend(episodes([10] * 5))

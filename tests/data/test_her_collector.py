@@ -88,16 +88,32 @@ def run(collector):
 
 def test_trajectory_write_mode():
     rb = her_buffer()
-    run(Collector(make_env(), RandomPolicy(make_env().action_spec), frames_per_batch=14, total_frames=420,
-                  replay_buffer=rb, replay_write_mode="trajectory"))
+    run(
+        Collector(
+            make_env(),
+            RandomPolicy(make_env().action_spec),
+            frames_per_batch=14,
+            total_frames=420,
+            replay_buffer=rb,
+            replay_write_mode="trajectory",
+        )
+    )
     stored = check_goals_from_own_future(rb)
     assert len(set(lengths(stored).tolist())) > 3, "the fixture should have episodes of many lengths"
 
 
 def test_trajs_per_batch_with_a_buffer_writes_trajectories():
     rb = her_buffer()
-    run(Collector(make_env(), RandomPolicy(make_env().action_spec), frames_per_batch=14, total_frames=280,
-                  replay_buffer=rb, trajs_per_batch=3))
+    run(
+        Collector(
+            make_env(),
+            RandomPolicy(make_env().action_spec),
+            frames_per_batch=14,
+            total_frames=280,
+            replay_buffer=rb,
+            trajs_per_batch=3,
+        )
+    )
     check_goals_from_own_future(rb)
 
 
@@ -113,8 +129,9 @@ def test_trajs_per_batch_batches_written_by_hand():
     env = make_env()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # traj_format's default is changing
-        collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=14, total_frames=140,
-                              trajs_per_batch=4, traj_format="padded")
+        collector = Collector(
+            env, RandomPolicy(env.action_spec), frames_per_batch=14, total_frames=140, trajs_per_batch=4, traj_format="padded"
+        )
         padded = next(iter(collector))
         collector.shutdown()
     assert (~padded["collector", "mask"]).any(), "the fixture should pad"
@@ -126,8 +143,14 @@ def test_trajs_per_batch_batches_written_by_hand():
     rb.extend(padded[padded["collector", "mask"]])  # the valid steps only
     check_goals_from_own_future(rb)
 
-    collector = Collector(make_env(seed=1), RandomPolicy(env.action_spec), frames_per_batch=14, total_frames=140,
-                          trajs_per_batch=4, traj_format="cat")
+    collector = Collector(
+        make_env(seed=1),
+        RandomPolicy(env.action_spec),
+        frames_per_batch=14,
+        total_frames=140,
+        trajs_per_batch=4,
+        traj_format="cat",
+    )
     rb = her_buffer()
     for batch in collector:
         rb.extend(batch)  # flat, whole trajectories
@@ -162,8 +185,14 @@ def test_writer_processes_of_a_multi_sync_collector():
 
     sampler = HERSampler(SparseGoalReward(0.4), strategy="final", k=1e9)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(2000), sampler=sampler, batch_size=2048, shared=True)
-    collector = MultiSyncCollector([point_env, point_env], RandomPolicy(make_env().action_spec), frames_per_batch=28,
-                                   total_frames=168, replay_buffer=rb, replay_write_mode="trajectory")
+    collector = MultiSyncCollector(
+        [point_env, point_env],
+        RandomPolicy(make_env().action_spec),
+        frames_per_batch=28,
+        total_frames=168,
+        replay_buffer=rb,
+        replay_write_mode="trajectory",
+    )
     run(collector)
     assert len(rb) > 0
     stored = rb.storage.get(torch.arange(len(rb)))

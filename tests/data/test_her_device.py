@@ -18,8 +18,17 @@ from torchrl_demo.data import HERSampler, PackedTensorStorage
 from torchrl_demo.envs import SparseGoalReward
 
 FACTORIES = {
-    torch.zeros, torch.ones, torch.full, torch.empty, torch.arange, torch.rand, torch.randint,
-    torch.randn, torch.tensor, torch.as_tensor, torch.linspace,
+    torch.zeros,
+    torch.ones,
+    torch.full,
+    torch.empty,
+    torch.arange,
+    torch.rand,
+    torch.randint,
+    torch.randn,
+    torch.tensor,
+    torch.as_tensor,
+    torch.linspace,
 }
 
 
@@ -93,8 +102,10 @@ def test_a_generator_on_another_device_is_used_and_its_draws_moved():
 def test_cuda_storage(storage_cls):
     for generator in (None, torch.Generator().manual_seed(0)):
         rb = TensorDictReplayBuffer(
-            storage=storage_cls(125, device="cuda"), sampler=HERSampler(SparseGoalReward(0.05)),
-            batch_size=2048, generator=generator,
+            storage=storage_cls(125, device="cuda"),
+            sampler=HERSampler(SparseGoalReward(0.05)),
+            batch_size=2048,
+            generator=generator,
         )
         lengths = {}
         for i in range(20):  # full and wrapping

@@ -252,8 +252,11 @@ def test_the_buffers_own_writes_never_rebuild(monkeypatch, tmp_path, buffer_cls,
     rebuilds = []
     real = _EpisodeIndex.rebuild
     monkeypatch.setattr(_EpisodeIndex, "rebuild", lambda self, s: (rebuilds.append(len(s)), real(self, s)))
-    make = {"lazy": lambda: LazyTensorStorage(50), "memmap": lambda: LazyMemmapStorage(50, scratch_dir=tmp_path),
-            "packed": lambda: PackedTensorStorage(50)}[storage]
+    make = {
+        "lazy": lambda: LazyTensorStorage(50),
+        "memmap": lambda: LazyMemmapStorage(50, scratch_dir=tmp_path),
+        "packed": lambda: PackedTensorStorage(50),
+    }[storage]
     rb = buffer_cls(storage=make(), sampler=HERSampler(SparseGoalReward(0.05)), batch_size=64)
     for i in range(12):  # wraps twice
         rb.extend(episodes([3 + i % 4], first_id=i))

@@ -12,8 +12,7 @@ from torchrl_demo.envs import SparseGoalReward
 
 
 def buffers():
-    agent = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), sampler=HERSampler(SparseGoalReward(0.05)),
-                                   batch_size=64)
+    agent = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), sampler=HERSampler(SparseGoalReward(0.05)), batch_size=64)
     agent.extend(her_episodes([10] * 5))
     demo_td = demo_episodes(n=3, T=10).exclude("observation", ("next", "observation"))
     demo_td.set("observation", torch.zeros(3, 10, 2))

@@ -12,8 +12,7 @@ def _size(path) -> int:
 
 
 def rows(n, start=0):
-    return TensorDict({"a": torch.randn(n, 3), "b": torch.arange(start, start + n),
-                       "next": {"c": torch.rand(n, 2) > 0.5}}, [n])
+    return TensorDict({"a": torch.randn(n, 3), "b": torch.arange(start, start + n), "next": {"c": torch.rand(n, 2) > 0.5}}, [n])
 
 
 def test_dumps_writes_the_filled_rows_and_loads_them_back(tmp_path):

@@ -29,8 +29,9 @@ def test_collection_is_deterministic_and_only_success_filters():
     a, _, _ = collect("FetchPush-v4", 3, quality=DEFAULT_QUALITY["FetchPush-v4"], seed=5, progress=False)
     b, _, _ = collect("FetchPush-v4", 3, quality=DEFAULT_QUALITY["FetchPush-v4"], seed=5, progress=False)
     assert torch.equal(a["action"], b["action"]) and torch.equal(a["sim_state"], b["sim_state"])
-    ok, stats, _ = collect("FetchSlide-v4", 2, quality=DEFAULT_QUALITY["FetchSlide-v4"], seed=0, only_success=True,
-                           progress=False)
+    ok, stats, _ = collect(
+        "FetchSlide-v4", 2, quality=DEFAULT_QUALITY["FetchSlide-v4"], seed=0, only_success=True, progress=False
+    )
     assert (ok["next", "is_success"][:, -1] == 1).all() and stats["attempts"] > 2
 
 
@@ -78,16 +79,36 @@ def test_render_writes_gifs(tmp_path):
 
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     probe = subprocess.run(
-        [sys.executable, "-c", "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
-         "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); assert e.render().shape[-1] == 3"],
-        env=env, capture_output=True,
+        [
+            sys.executable,
+            "-c",
+            "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
+            "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); assert e.render().shape[-1] == 3",
+        ],
+        env=env,
+        capture_output=True,
     )
     if probe.returncode != 0:
         pytest.skip(f"no headless OpenGL here (MUJOCO_GL={env['MUJOCO_GL']})")
     out = subprocess.run(
-        [sys.executable, "-m", "demos.collect", "--task", "FetchReach-v4", "--episodes", "2", "--out",
-         str(tmp_path / "r"), "--render", "1", "--no-progress"],
-        env=env, capture_output=True, text=True, check=True,
+        [
+            sys.executable,
+            "-m",
+            "demos.collect",
+            "--task",
+            "FetchReach-v4",
+            "--episodes",
+            "2",
+            "--out",
+            str(tmp_path / "r"),
+            "--render",
+            "1",
+            "--no-progress",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout
     assert "1 GIFs" in out
     import imageio.v2 as imageio
@@ -104,8 +125,7 @@ def test_demos_feed_the_normaliser():
 
     demos, _, _ = collect("FetchPush-v4", 2, quality=DEFAULT_QUALITY["FetchPush-v4"], seed=0, progress=False)
     # seeded: the normaliser sees a HER sample (100 rows drawn with replacement) of the 100 demo rows
-    buffer = make_demo_buffer(demos, fetch_reward_fn("FetchPush-v4"), batch_size=32,
-                              generator=torch.Generator().manual_seed(0))
+    buffer = make_demo_buffer(demos, fetch_reward_fn("FetchPush-v4"), batch_size=32, generator=torch.Generator().manual_seed(0))
     _, actor, _ = make_actor_critic(25, 3, -torch.ones(4), torch.ones(4), hidden=(8,))
     update_normalizers(actor, buffer.sampler, demos.reshape(-1))
     assert int(actor.obs_norm.count) == 100 and int(actor.goal_norm.count) == 100

@@ -38,8 +38,10 @@ def test_collection_is_deterministic_per_seed():
 # episodes of 20), well inside every measured gap but more than chance differences of 20 episodes.
 @pytest.mark.parametrize("task", ["FetchPush-v4", "FetchPickAndPlace-v4", "FetchSlide-v4"])
 def test_higher_quality_succeeds_more(task):
-    rates = {q: _success(collect(task, 20, quality=PersonQuality(quality=q), seed=0, style="person", progress=False)[0])
-             for q in (1.0, 0.0)}
+    rates = {
+        q: _success(collect(task, 20, quality=PersonQuality(quality=q), seed=0, style="person", progress=False)[0])
+        for q in (1.0, 0.0)
+    }
     assert rates[1.0] >= rates[0.0] + 0.25, rates
 
 
@@ -57,8 +59,11 @@ def test_push_failures_follow_the_start_state_not_the_seed():
     failed = []
     for demo_seed in (0, 1):
         demo = make_demonstrator("FetchPush-v4", seed=demo_seed, style="person")
-        failed.append(np.array([failure_cause("FetchPush-v4", record_episode(env, demo, episode_seed(0, i))[0]) is not None
-                                for i in range(30)]))
+        failed.append(
+            np.array(
+                [failure_cause("FetchPush-v4", record_episode(env, demo, episode_seed(0, i))[0]) is not None for i in range(30)]
+            )
+        )
     env.close()
     assert failed[0].sum() >= 4, failed[0]  # imperfect at the default quality
     assert (failed[0] & failed[1]).sum() >= 0.6 * failed[0].sum(), failed
@@ -67,8 +72,9 @@ def test_push_failures_follow_the_start_state_not_the_seed():
 def _pnp_obs(grip, block):
     """A PickAndPlace observation from positions only (velocities and rotations zero, fingers open)."""
     grip, block = np.asarray(grip, dtype=np.float64), np.asarray(block, dtype=np.float64)
-    return np.concatenate([grip, block, block - grip, [0.05, 0.05], np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3),
-                           np.zeros(2)])
+    return np.concatenate(
+        [grip, block, block - grip, [0.05, 0.05], np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(2)]
+    )
 
 
 def test_errors_are_functions_of_the_positions():
@@ -107,9 +113,14 @@ def _episode(objects, goal, held=False, success=False):
     obs[:, 6:9] = obs[:, 3:6] - obs[:, 0:3]
     obs[:, 9:11] = 0.025
     n = len(objects) - 1
-    return TensorDict({"observation": torch.from_numpy(obs[:-1]), "desired_goal": torch.tensor([goal] * n),
-                       "next": {"observation": torch.from_numpy(obs[1:]), "is_success": torch.full((n,), float(success))}},
-                      batch_size=[n])
+    return TensorDict(
+        {
+            "observation": torch.from_numpy(obs[:-1]),
+            "desired_goal": torch.tensor([goal] * n),
+            "next": {"observation": torch.from_numpy(obs[1:]), "is_success": torch.full((n,), float(success))},
+        },
+        batch_size=[n],
+    )
 
 
 def test_failure_causes_from_the_object_path():
@@ -128,8 +139,9 @@ def test_failure_causes_from_the_object_path():
 
 def test_cli_records_style_and_quality(tmp_path):
     out = tmp_path / "push_person"
-    meta = collect_main(["--task", "FetchPush-v4", "--style", "person", "--quality", "0.7", "--episodes", "2",
-                         "--out", str(out), "--no-progress"])
+    meta = collect_main(
+        ["--task", "FetchPush-v4", "--style", "person", "--quality", "0.7", "--episodes", "2", "--out", str(out), "--no-progress"]
+    )
     written = json.loads((out / "metadata.json").read_text())
     assert written["generator"]["style"] == "person" and written["generator"]["quality"]["quality"] == 0.7
     assert written["generator"]["name"] == "demos.scripted.PersonPushDemonstrator"

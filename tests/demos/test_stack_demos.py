@@ -139,8 +139,18 @@ def test_cli_only_success_and_block_count_validation(tmp_path):
     out = tmp_path / "stack2"
     # a clumsy demonstrator (large grasp errors) fails some episodes; --only-success keeps the others
     meta = collect_main(
-        ["--task", "FetchStack2-v0", "--episodes", "2", "--out", str(out), "--only-success", "--grasp-error", "0.02",
-         "--no-progress"]
+        [
+            "--task",
+            "FetchStack2-v0",
+            "--episodes",
+            "2",
+            "--out",
+            str(out),
+            "--only-success",
+            "--grasp-error",
+            "0.02",
+            "--no-progress",
+        ]
     )
     assert meta["num_episodes"] == 2 and meta["success_rate"] == 1.0 and meta["attempts"] > 2
     assert meta["generator"]["only_success"] and meta["generator"]["name"] == "demos.scripted.StackDemonstrator"

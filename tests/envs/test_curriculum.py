@@ -85,8 +85,7 @@ def test_outcomes_are_read_in_the_order_the_env_finished_the_episodes():
     source[1, 3] = torch.tensor([7, 1])
     success = torch.zeros(2, 6, dtype=torch.bool)
     success[0, 5] = success[1, 2] = True
-    batch = TensorDict({DEMO_SOURCE_KEY: source, "next": {"done": done[..., None], "is_success": success[..., None]}},
-                       [2, 6])
+    batch = TensorDict({DEMO_SOURCE_KEY: source, "next": {"done": done[..., None], "is_success": success[..., None]}}, [2, 6])
     assert curriculum_outcomes(batch) == [(4, 7, False), (6, 9, True), (5, 8, True), (7, 1, False)]
     assert curriculum_outcomes(batch.exclude(DEMO_SOURCE_KEY)) == []
 
@@ -118,8 +117,7 @@ def reach_demos(tmp_path_factory):
 def reverse_reset(path, **kw):
     from torchrl_demo.envs import DemoStateReset
 
-    return DemoStateReset.from_demo_set(path, p=1.0, seed=3, curriculum={"step_size": 10, "window": 1,
-                                                                          "threshold": 1.0}, **kw)
+    return DemoStateReset.from_demo_set(path, p=1.0, seed=3, curriculum={"step_size": 10, "window": 1, "threshold": 1.0}, **kw)
 
 
 @pytest.mark.mujoco

@@ -41,8 +41,10 @@ def test_alone_p1_every_copy_starts_at_a_recorded_state_with_its_demonstration_f
     assert td.get(DEMO_START_KEY).all()
     finals = demos.get(("next", "achieved_goal"))[:, -1]
     for copy, episode, step in env.transform.last:
-        assert torch.allclose(td.get("achieved_goal")[copy], demos.get("achieved_goal")[episode, step] if step < T
-                              else demos.get(("next", "achieved_goal"))[episode, -1])
+        assert torch.allclose(
+            td.get("achieved_goal")[copy],
+            demos.get("achieved_goal")[episode, step] if step < T else demos.get(("next", "achieved_goal"))[episode, -1],
+        )
         assert torch.allclose(td.get("desired_goal")[copy], finals[episode])
         assert torch.allclose(td.get("observation")[copy, :2], td.get("achieved_goal")[copy])
     td = env.rand_step(td)

@@ -26,7 +26,8 @@ def networks():
     torch.manual_seed(0)
     actor = TensorDictModule(
         torch.nn.Sequential(torch.nn.Linear(OBS, 16), torch.nn.Tanh(), torch.nn.Linear(16, ACT), torch.nn.Tanh()),
-        in_keys=["observation"], out_keys=["action"],
+        in_keys=["observation"],
+        out_keys=["action"],
     )
     critic = ValueOperator(Critic(), in_keys=["observation", "action"])
     return actor, critic
@@ -115,8 +116,7 @@ def test_composes_with_torchrl_losses(base):
         assert torch.allclose(QFilteredBCLoss.from_loss_module(rl, q_reduce="first")._q(demo), qs[0])
     out_rl, out_bc = rl(td.clone()), bc(td.clone())
     lambda_rl = 1e-3
-    (lambda_rl * out_rl["loss_actor"] + out_rl["loss_qvalue" if base == "td3" else "loss_value"]
-     + out_bc["loss_bc"]).backward()
+    (lambda_rl * out_rl["loss_actor"] + out_rl["loss_qvalue" if base == "td3" else "loss_value"] + out_bc["loss_bc"]).backward()
     combined = grads(actor)
     # the actor's gradient is exactly lambda_rl * grad(RL actor loss) + grad(BC)
     actor.zero_grad()

@@ -85,8 +85,9 @@ def test_clipped_double_q_filter_compares_the_minimum_of_both_critics():
         return GoalDDPGLoss(actor, critic, gamma=0.5, lambda_bc=None, **kw)(td)["bc_accept"].item()
 
     assert accept() == pytest.approx(0.0)  # Q1 alone would accept the three rows with a_x > 0.5
-    single = GoalDDPGLoss(actor, type(critic)(critic.net.nets[0], critic.obs_norm, critic.goal_norm, critic.scale),
-                          gamma=0.5, lambda_bc=None)
+    single = GoalDDPGLoss(
+        actor, type(critic)(critic.net.nets[0], critic.obs_norm, critic.goal_norm, critic.scale), gamma=0.5, lambda_bc=None
+    )
     assert single(td)["bc_accept"].item() == pytest.approx(3 / 6)
     assert accept(q_filter_margin=0.5) == pytest.approx(3 / 6)  # the ties, not the rows the minimum rejects
 

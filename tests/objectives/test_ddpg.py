@@ -62,9 +62,13 @@ def test_unclipped_target():
     "reward_range, reward, q_next, expected",
     [
         # {0, 1} rewards (stacking success): values in [0, 1/(1-0.9)] = [0, 10]
-        ((0.0, 1.0), 1.0, 100.0, 10.0), ((0.0, 1.0), 0.0, -5.0, 0.0), ((0.0, 1.0), 1.0, 3.0, 1.0 + 0.9 * 3.0),
+        ((0.0, 1.0), 1.0, 100.0, 10.0),
+        ((0.0, 1.0), 0.0, -5.0, 0.0),
+        ((0.0, 1.0), 1.0, 3.0, 1.0 + 0.9 * 3.0),
         # {-1, ..., 3} rewards (stacking step reward, 4 blocks): values in [-10, 30]
-        ((-1.0, 3.0), 3.0, 100.0, 30.0), ((-1.0, 3.0), -1.0, -100.0, -10.0), ((-1.0, 3.0), 3.0, 20.0, 3.0 + 18.0),
+        ((-1.0, 3.0), 3.0, 100.0, 30.0),
+        ((-1.0, 3.0), -1.0, -100.0, -10.0),
+        ((-1.0, 3.0), 3.0, 20.0, 3.0 + 18.0),
     ],
 )
 def test_target_clipping_follows_the_reward_range(reward_range, reward, q_next, expected):
@@ -169,8 +173,9 @@ def test_corrupt_and_mismatched_checkpoints_are_clear_errors(tmp_path):
         load_checkpoint(bad, loss=loss)
     _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(16,))
     other = GoalDDPGLoss(actor, critic, lambda_bc=0.0)
-    with pytest.raises(ValueError,
-                       match=r"(?s)ok.pt does not match these networks/optimisers: .*size mismatch for actor.net.0.weight"):
+    with pytest.raises(
+        ValueError, match=r"(?s)ok.pt does not match these networks/optimisers: .*size mismatch for actor.net.0.weight"
+    ):
         load_checkpoint(path, loss=other)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.pt", loss=loss)

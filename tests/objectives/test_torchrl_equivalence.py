@@ -55,8 +55,17 @@ def batch(seed, n=24, n_demo=10):
 
 def torchrl_method(policy, critic, *, target_range, lambda_rl=LAMBDA_RL, action_l2=ACTION_L2):
     """The method as docs/guide.md composes it from TorchRL's DDPGLoss (the library's factory)."""
-    return torchrl_method_loss(policy, critic, action_low=LOW, action_high=HIGH, gamma=GAMMA, target_range=target_range,
-                               lambda_rl=lambda_rl, action_l2=action_l2, tau=1 - POLYAK)
+    return torchrl_method_loss(
+        policy,
+        critic,
+        action_low=LOW,
+        action_high=HIGH,
+        gamma=GAMMA,
+        target_range=target_range,
+        lambda_rl=lambda_rl,
+        action_l2=action_l2,
+        tau=1 - POLYAK,
+    )
 
 
 def adam(actor, critic):
@@ -85,8 +94,16 @@ def flat_net(params):
 def test_goal_ddpg_loss_and_the_torchrl_composition_give_identical_updates():
     target_range = value_bounds((-1.0, 0.0), GAMMA)
     _, actor_a, critic_a = nets()
-    goal = GoalDDPGLoss(actor_a, critic_a, gamma=GAMMA, target_range=target_range, action_l2=ACTION_L2,
-                        lambda_rl=LAMBDA_RL, lambda_bc=None, q_filter=True)
+    goal = GoalDDPGLoss(
+        actor_a,
+        critic_a,
+        gamma=GAMMA,
+        target_range=target_range,
+        action_l2=ACTION_L2,
+        lambda_rl=LAMBDA_RL,
+        lambda_bc=None,
+        q_filter=True,
+    )
     policy_b, actor_b, critic_b = nets()
     trl, ddpg, updater = torchrl_method(policy_b, critic_b, target_range=target_range)
     optim_a, optim_b = adam(actor_a, critic_a), adam(actor_b, critic_b)
@@ -139,8 +156,12 @@ def ddpg_with_clipped_td0(target_range, gamma=0.9):
 @pytest.mark.parametrize(
     "reward_range, reward, q_next, expected",
     [
-        ((0.0, 1.0), 1.0, 100.0, 10.0), ((0.0, 1.0), 0.0, -5.0, 0.0), ((0.0, 1.0), 1.0, 3.0, 1.0 + 0.9 * 3.0),
-        ((-1.0, 3.0), 3.0, 100.0, 30.0), ((-1.0, 3.0), -1.0, -100.0, -10.0), ((-1.0, 3.0), 3.0, 20.0, 3.0 + 18.0),
+        ((0.0, 1.0), 1.0, 100.0, 10.0),
+        ((0.0, 1.0), 0.0, -5.0, 0.0),
+        ((0.0, 1.0), 1.0, 3.0, 1.0 + 0.9 * 3.0),
+        ((-1.0, 3.0), 3.0, 100.0, 30.0),
+        ((-1.0, 3.0), -1.0, -100.0, -10.0),
+        ((-1.0, 3.0), 3.0, 20.0, 3.0 + 18.0),
     ],
 )
 def test_clipped_td0_follows_the_reward_range(reward_range, reward, q_next, expected):

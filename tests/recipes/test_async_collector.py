@@ -26,11 +26,21 @@ def _cfg(tmp_path, **train) -> Config:
     cfg = Config()
     cfg.env = dataclasses.replace(cfg.env, task="FetchReach-v4", num_envs=2)
     cfg.agent = dataclasses.replace(cfg.agent, hidden=(32, 32))
-    cfg.train = dataclasses.replace(cfg.train, epochs=2, cycles=2, updates_per_step=0.02, batch_size=32,
-                                    buffer_size=2000, threads=1, collector="async", **train)
+    cfg.train = dataclasses.replace(
+        cfg.train,
+        epochs=2,
+        cycles=2,
+        updates_per_step=0.02,
+        batch_size=32,
+        buffer_size=2000,
+        threads=1,
+        collector="async",
+        **train,
+    )
     cfg.eval = dataclasses.replace(cfg.eval, n_test_rollouts=2, num_envs=2)
-    cfg.log = dataclasses.replace(cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path / "runs"),
-                                  progress=False)
+    cfg.log = dataclasses.replace(
+        cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path / "runs"), progress=False
+    )
     return cfg
 
 

@@ -42,25 +42,40 @@ def inputs(tmp_path_factory):
     obs.flush()
     episodes, meta = load_demo_set(push)
     sim = ("is_success", "sim_state", "sim_goal", ("next", "sim_state"), ("next", "sim_goal"))
-    save_demo_set(d / "nosim", episodes.exclude(*sim),
-                  task="FetchPush-v4", generator={"name": "test"}, seed=0)
+    save_demo_set(d / "nosim", episodes.exclude(*sim), task="FetchPush-v4", generator={"name": "test"}, seed=0)
     (d / "garbage.pt").write_bytes(b"not a checkpoint")
     _, actor, critic = make_actor_critic(10, 3, -torch.ones(4), torch.ones(4), hidden=(8,))
     loss = GoalDDPGLoss(actor, critic, lambda_bc=0.0)
     save_checkpoint(d / "other.pt", loss=loss, optim=DDPGOptimizers.adam(loss, actor_lr=1e-3, critic_lr=1e-3), extra={})
-    out = run_cli(["reach-her", "--train.epochs", "1", "--train.cycles", "1", "--eval.n-test-rollouts", "1",
-                   "--eval.num-envs", "1"], d, timeout=600)
+    out = run_cli(
+        ["reach-her", "--train.epochs", "1", "--train.cycles", "1", "--eval.n-test-rollouts", "1", "--eval.num-envs", "1"],
+        d,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr
     run_id = next(p.name for p in (d / "runs").iterdir())
     return d, run_id
 
 
 def run_cli(args, d, timeout=60):
-    flags = ["--log.out-dir", str(d / "runs"), "--log.tracking-uri", f"sqlite:///{d}/mlflow.db", "--log.no-progress",
-             "--train.threads", "1"]
+    flags = [
+        "--log.out-dir",
+        str(d / "runs"),
+        "--log.tracking-uri",
+        f"sqlite:///{d}/mlflow.db",
+        "--log.no-progress",
+        "--train.threads",
+        "1",
+    ]
     start = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", "recipes.train", *args, *flags], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "recipes.train", *args, *flags],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         stdout, stderr = proc.communicate(timeout=timeout)
         seconds = time.monotonic() - start
@@ -85,27 +100,47 @@ def _group_alive(pgid: int, wait: float = 5.0) -> bool:
 
 
 CASES = {
-    "other task": (["push-ours", "--demo.path", "{d}/reach"], "--demo.path {d}/reach: ",
-                   "demos of task 'FetchReach-v4', but they are used with 'FetchPush-v4'"),
+    "other task": (
+        ["push-ours", "--demo.path", "{d}/reach"],
+        "--demo.path {d}/reach: ",
+        "demos of task 'FetchReach-v4', but they are used with 'FetchPush-v4'",
+    ),
     "missing set": (["push-ours", "--demo.path", "{d}/nowhere"], "--demo.path {d}/nowhere: ", "does not exist"),
     "truncated": (["push-ours", "--demo.path", "{d}/truncated"], "--demo.path {d}/truncated: ", "observation"),
     "invalid json": (["push-ours", "--demo.path", "{d}/badjson"], "--demo.path {d}/badjson: ", "not valid JSON"),
     "nan": (["push-ours", "--demo.path", "{d}/nan"], "--demo.path {d}/nan: ", "NaN"),
-    "no sim states": (["push-ours-resets", "--demo.path", "{d}/nosim"], "--demo.path {d}/nosim: ",
-                      "no simulator states"),
-    "init actor missing": (["push-bc-her", "--agent.init-actor", "{d}/none.pt"], "--agent.init-actor {d}/none.pt",
-                           "no checkpoint"),
-    "init actor unreadable": (["push-bc-her", "--agent.init-actor", "{d}/garbage.pt"],
-                              "--agent.init-actor {d}/garbage.pt: ", "not a readable checkpoint"),
-    "init actor of other networks": (["push-bc-her", "--agent.init-actor", "{d}/other.pt"],
-                                     "--agent.init-actor {d}/other.pt: ", "does not match this actor"),
+    "no sim states": (["push-ours-resets", "--demo.path", "{d}/nosim"], "--demo.path {d}/nosim: ", "no simulator states"),
+    "init actor missing": (
+        ["push-bc-her", "--agent.init-actor", "{d}/none.pt"],
+        "--agent.init-actor {d}/none.pt",
+        "no checkpoint",
+    ),
+    "init actor unreadable": (
+        ["push-bc-her", "--agent.init-actor", "{d}/garbage.pt"],
+        "--agent.init-actor {d}/garbage.pt: ",
+        "not a readable checkpoint",
+    ),
+    "init actor of other networks": (
+        ["push-bc-her", "--agent.init-actor", "{d}/other.pt"],
+        "--agent.init-actor {d}/other.pt: ",
+        "does not match this actor",
+    ),
     "resume missing run": (["reach-her", "--log.resume", "nope"], "--log.resume nope", "no run directory"),
-    "resume changed option": (["reach-her", "--train.epochs", "2", "--agent.gamma", "0.5", "--log.resume", "{run}"],
-                              "--log.resume {run}: ", "agent.gamma: saved 0.98, given 0.5"),
-    "episode length": (["push-her", "--env.max-episode-steps", "40", "--train.updates-per-step", "0.025"],
-                       "--env.max-episode-steps 40: ", "truncated after 50 steps"),
-    "ray address": (["push-her", "--train.collector", "ray", "--ray.address", "127.0.0.1:9"],
-                    "--ray.address 127.0.0.1:9: ", "no Ray head answers"),
+    "resume changed option": (
+        ["reach-her", "--train.epochs", "2", "--agent.gamma", "0.5", "--log.resume", "{run}"],
+        "--log.resume {run}: ",
+        "agent.gamma: saved 0.98, given 0.5",
+    ),
+    "episode length": (
+        ["push-her", "--env.max-episode-steps", "40", "--train.updates-per-step", "0.025"],
+        "--env.max-episode-steps 40: ",
+        "truncated after 50 steps",
+    ),
+    "ray address": (
+        ["push-her", "--train.collector", "ray", "--ray.address", "127.0.0.1:9"],
+        "--ray.address 127.0.0.1:9: ",
+        "no Ray head answers",
+    ),
 }
 
 
@@ -128,9 +163,14 @@ def test_a_bad_input_is_one_line_exit_2_and_nothing_left_running(inputs, case):
 def test_sigterm_during_training_shuts_the_workers_down(inputs):
     d, _ = inputs
     flags = ["--log.out-dir", str(d / "runs"), "--log.tracking-uri", f"sqlite:///{d}/mlflow.db", "--log.no-progress"]
-    proc = subprocess.Popen([sys.executable, "-m", "recipes.train", "reach-her", "--train.collector", "async", *flags],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "recipes.train", "reach-her", "--train.collector", "async", *flags],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and len(_children(proc.pid)) < 1:
@@ -159,8 +199,14 @@ train.main(train.cli(sys.argv[1:]))
 def test_an_error_just_after_the_workers_started_does_not_hang_the_exit(inputs):
     d, _ = inputs
     flags = ["--log.out-dir", str(d / "runs"), "--log.tracking-uri", f"sqlite:///{d}/mlflow.db", "--log.no-progress"]
-    proc = subprocess.Popen([sys.executable, "-c", RAISE_AT_START, "reach-her", *flags], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", RAISE_AT_START, "reach-her", *flags],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         _, stderr = proc.communicate(timeout=120)
     except subprocess.TimeoutExpired:

@@ -127,11 +127,13 @@ def test_rules_between_fields(tmp_path):
 
     # the update-to-data ratio must give a whole number of updates per cycle
     assert "--train.updates-per-step 0.333: gives 33.3 updates per cycle of 100 env steps" in problems(
-        train={"updates_per_step": 0.333})
+        train={"updates_per_step": 0.333}
+    )
     assert "--train.updates-per-step 0.001: gives 0.1 updates per cycle" in problems(train={"updates_per_step": 0.001})
     assert problems(train={"updates_per_step": 0.01}, env={"num_envs": 2}) == ""  # 1 per cycle
     assert "--train.buffer-size 99: must hold at least one cycle's episodes (>= 100 transitions)" in problems(
-        train={"buffer_size": 99})
+        train={"buffer_size": 99}
+    )
     assert problems(train={"buffer_size": 99, "collect": False}, demo={"path": str(tmp_path)}, log={"method": "bc"}) == ""
     assert "needs demonstrations: set --demo.path" in problems(agent={"lambda_bc": 0.5})
     assert "train.collect=False (offline BC) needs demonstrations" in problems(train={"collect": False})
@@ -156,16 +158,20 @@ def test_a_missing_demo_set_is_made_only_for_the_default_path(tmp_path, monkeypa
     assert not Path(default).exists()
 
     def problems(path, collect_missing):
-        return "\n".join(config_problems(_with(Config(), env={"task": task}, log={"method": "no_bc"},
-                                               demo={"path": path, "collect_missing": collect_missing})))
+        return "\n".join(
+            config_problems(
+                _with(
+                    Config(), env={"task": task}, log={"method": "no_bc"}, demo={"path": path, "collect_missing": collect_missing}
+                )
+            )
+        )
 
     # the preset's own default set is made if missing (python -m demos.collect), also spelled differently
     assert problems(default, True) == "" and problems(f"./{default}", True) == ""
     assert problems(str(tmp_path / default), True) == ""
     # any other missing path is an error naming the flag, with or without collect_missing
     other = str(tmp_path / "my_demos")
-    assert f"--demo.path {other}: does not exist; make it with `python -m demos.collect --task {task}" in problems(
-        other, False)
+    assert f"--demo.path {other}: does not exist; make it with `python -m demos.collect --task {task}" in problems(other, False)
     assert f"--demo.collect-missing makes only the task's default set, {default}" in problems(other, True)
     assert f"--demo.path {default}: does not exist" in problems(default, False)
     Path(other).mkdir()
@@ -193,8 +199,9 @@ def test_main_validates_before_building_anything(tmp_path, monkeypatch):
         raise AssertionError("an env was built")
 
     monkeypatch.setattr(recipes.build, "make_fetch_env", no_env)
-    cfg = _with(Config(), train={"epochs": -3},
-                log={"out_dir": str(tmp_path / "runs"), "tracking_uri": f"sqlite:///{tmp_path}/mlflow.db"})
+    cfg = _with(
+        Config(), train={"epochs": -3}, log={"out_dir": str(tmp_path / "runs"), "tracking_uri": f"sqlite:///{tmp_path}/mlflow.db"}
+    )
     with pytest.raises(ConfigError, match="--train.epochs -3: must be >= 1"):
         train.main(cfg)
     with pytest.raises(ConfigError, match="--train.epochs -3: must be >= 1"):
@@ -208,9 +215,23 @@ def test_the_command_line_says_which_flag_is_wrong(tmp_path):
     and nothing made (no run directory, no MLflow store, no demo set)."""
     missing = tmp_path / "my_demos"
     proc = subprocess.run(
-        [sys.executable, "-m", "recipes.train", "reach-ours", "--train.epochs", "-3", "--demo.path", str(missing),
-         "--log.out-dir", str(tmp_path / "runs"), "--log.tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "recipes.train",
+            "reach-ours",
+            "--train.epochs",
+            "-3",
+            "--demo.path",
+            str(missing),
+            "--log.out-dir",
+            str(tmp_path / "runs"),
+            "--log.tracking-uri",
+            f"sqlite:///{tmp_path}/mlflow.db",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 2, proc.stderr
     assert "--train.epochs -3: must be >= 1" in proc.stderr
@@ -221,8 +242,9 @@ def test_the_command_line_says_which_flag_is_wrong(tmp_path):
 def test_the_updates_per_step_an_error_suggests_is_accepted():
     import re
 
-    cfg = _with(Config(), env={"task": "FetchStack4-v0", "num_envs": 1, "max_episode_steps": 150},
-                train={"updates_per_step": 0.35})  # 52.5 updates per cycle of 150 env steps
+    cfg = _with(
+        Config(), env={"task": "FetchStack4-v0", "num_envs": 1, "max_episode_steps": 150}, train={"updates_per_step": 0.35}
+    )  # 52.5 updates per cycle of 150 env steps
     (problem,) = config_problems(cfg)
     suggested = re.search(r"e\.g\. ([0-9.]+) for (\d+)", problem)
     assert suggested is not None, problem

@@ -62,16 +62,42 @@ def test_fixed_task_sets_are_paired_and_disjoint(tmp_path):
     run_dir.mkdir(parents=True)
     (run / "checkpoint.pt").rename(run_dir / "checkpoint.pt")
     # a run that was never re-evaluated: the report evaluates its checkpoints and logs them
-    report_main(["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--evaluate-missing",
-                 "--out-dir", str(tmp_path / "runs"), "--episodes", "20"])
+    report_main(
+        [
+            "--tracking-uri",
+            uri,
+            "--out",
+            str(tmp_path / "report"),
+            "--evaluate-missing",
+            "--out-dir",
+            str(tmp_path / "runs"),
+            "--episodes",
+            "20",
+        ]
+    )
     client = mlflow.MlflowClient(uri)
     logged = client.get_metric_history(r.info.run_id, "reeval/final/success_rate")
     assert len(logged) == 1 and logged[0].step == 1234
     assert [m.value for m in client.get_metric_history(r.info.run_id, "reeval/final/episodes")] == [20]
     assert "| her | 1 | 1,234 | **" in (tmp_path / "report" / "report.md").read_text()  # re-evaluated, not n/a
     # by run id, several at once; logged under reselect/ for the selection tasks
-    out = evaluate_main(["--run", r.info.run_id, "--out-dir", str(tmp_path / "runs"), "--episodes", "8",
-                         "--num-envs", "4", "--tasks", "select", "--log-to-run", "--tracking-uri", uri])
+    out = evaluate_main(
+        [
+            "--run",
+            r.info.run_id,
+            "--out-dir",
+            str(tmp_path / "runs"),
+            "--episodes",
+            "8",
+            "--num-envs",
+            "4",
+            "--tasks",
+            "select",
+            "--log-to-run",
+            "--tracking-uri",
+            uri,
+        ]
+    )
     assert [o["tasks"] for o in out] == ["select"]
     assert len(client.get_metric_history(r.info.run_id, "reselect/final/success_rate")) == 1
     with pytest.raises(FileNotFoundError, match="no checkpoint.pt or best.pt in"):

@@ -20,8 +20,11 @@ def log_run(method, task, seed, values, *, group="g", offline=False, episodes=10
             mlflow.log_metric("eval/episodes", episodes, step=(i + 1) * 1000)
         # as recipes.evaluate logs them: at the step of the checkpoint (best.pt: the first best epoch)
         best_step = (values.index(max(values)) + 1) * 1000
-        for prefix, name, result, step in (("reeval", "final", final, len(values) * 1000), ("reeval", "best", best, best_step),
-                                           ("reselect", "final", select, len(values) * 1000)):
+        for prefix, name, result, step in (
+            ("reeval", "final", final, len(values) * 1000),
+            ("reeval", "best", best, best_step),
+            ("reselect", "final", select, len(values) * 1000),
+        ):
             if result is not None:
                 mlflow.log_metric(f"{prefix}/{name}/success_rate", result[0], step=step)
                 mlflow.log_metric(f"{prefix}/{name}/episodes", result[1], step=step)
@@ -72,7 +75,9 @@ def test_report_tables_are_reevaluated_finals_with_intervals(tmp_path):
     reports = mlflow.search_runs(experiment_names=["reports"])
     assert len(reports) == 1
     assert sorted(a.path for a in mlflow.MlflowClient(uri).list_artifacts(reports.run_id[0], "report")) == [
-        "report/FetchPush-v4.png", "report/report.md"]
+        "report/FetchPush-v4.png",
+        "report/report.md",
+    ]
     assert len(files) == 2
 
 
@@ -107,8 +112,11 @@ def test_smoothed_steps_to_threshold():
 
 
 def test_median_curve_keeps_runs_that_ended_early():
-    runs = [{"steps": [1, 2, 3], "values": [0.0, 0.5, 1.0]}, {"steps": [1, 2, 3], "values": [0.0, 0.5, 0.6]},
-            {"steps": [1], "values": [1.0]}]  # stopped at step 1 with 1.0 (target reached)
+    runs = [
+        {"steps": [1, 2, 3], "values": [0.0, 0.5, 1.0]},
+        {"steps": [1, 2, 3], "values": [0.0, 0.5, 0.6]},
+        {"steps": [1], "values": [1.0]},
+    ]  # stopped at step 1 with 1.0 (target reached)
     # dropping the third run after step 1 would give median(1.0, 0.6) = 0.8 at step 3
     assert median_curve(runs) == ([1, 2, 3], [0.0, 0.5, 1.0])
     late = [{"steps": [2, 3], "values": [0.2, 0.4]}, {"steps": [1, 3], "values": [0.0, 0.8]}]

@@ -70,11 +70,37 @@ PER_EPOCH = 50  # env steps: 1 env x 1 episode x 50 steps, 1 cycle per epoch
 
 def _flags(store) -> list[str]:
     return [
-        "reach-her", "--env.num-envs", "1", "--train.cycles", "1", "--train.episodes-per-env", "1",
-        "--train.updates-per-step", "0.1", "--train.batch-size", "32", "--train.buffer-size", "5000",
-        "--train.seed", "7", "--train.threads", "1", "--train.state-every", "1", "--agent.hidden", "32", "32",
-        "--eval.n-test-rollouts", "1", "--eval.num-envs", "1", "--log.tracking-uri", f"sqlite:///{store}/mlflow.db",
-        "--log.out-dir", str(store / "runs"), "--log.no-progress",
+        "reach-her",
+        "--env.num-envs",
+        "1",
+        "--train.cycles",
+        "1",
+        "--train.episodes-per-env",
+        "1",
+        "--train.updates-per-step",
+        "0.1",
+        "--train.batch-size",
+        "32",
+        "--train.buffer-size",
+        "5000",
+        "--train.seed",
+        "7",
+        "--train.threads",
+        "1",
+        "--train.state-every",
+        "1",
+        "--agent.hidden",
+        "32",
+        "32",
+        "--eval.n-test-rollouts",
+        "1",
+        "--eval.num-envs",
+        "1",
+        "--log.tracking-uri",
+        f"sqlite:///{store}/mlflow.db",
+        "--log.out-dir",
+        str(store / "runs"),
+        "--log.no-progress",
     ]
 
 
@@ -89,8 +115,12 @@ def store(tmp_path_factory):
 def _killed_run(store, point: str, epoch: int):
     """Starts a 4-epoch run that kills itself at ``point`` of ``epoch``; returns its run directory."""
     before = set((store / "runs").glob("*")) if (store / "runs").exists() else set()
-    proc = subprocess.run([sys.executable, "-c", KILLER, point, str(epoch), *_flags(store), "--train.epochs", "4"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", KILLER, point, str(epoch), *_flags(store), "--train.epochs", "4"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
     (run_dir,) = set((store / "runs").glob("*")) - before
     return run_dir
@@ -168,7 +198,16 @@ def test_resume_restores_buffer_and_networks_and_refuses_other_options(store):
     with pytest.raises(ValueError, match="larger than 1"):
         main(cli([*flags, *resume]))
     # --log.resume alone: the options the run saved, with --train.epochs on top
-    alone = cli([*resume, "--log.out-dir", str(store / "runs"), "--log.tracking-uri", f"sqlite:///{store}/mlflow.db",
-                 "--train.epochs", "2"])
+    alone = cli(
+        [
+            *resume,
+            "--log.out-dir",
+            str(store / "runs"),
+            "--log.tracking-uri",
+            f"sqlite:///{store}/mlflow.db",
+            "--train.epochs",
+            "2",
+        ]
+    )
     assert flatten(alone) == flatten(cli([*flags, "--train.epochs", "2", *resume]))
     assert main(alone)["epochs"] == 1

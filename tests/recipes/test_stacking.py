@@ -38,12 +38,14 @@ def small(cfg, tmp_path):
         cfg,
         env=dataclasses.replace(cfg.env, num_envs=1),
         agent=dataclasses.replace(cfg.agent, hidden=(16,)),
-        train=dataclasses.replace(cfg.train, epochs=1, cycles=1, updates_per_step=0.02, batch_size=16,
-                                  buffer_size=1000, threads=1),
+        train=dataclasses.replace(
+            cfg.train, epochs=1, cycles=1, updates_per_step=0.02, batch_size=16, buffer_size=1000, threads=1
+        ),
         demo=dataclasses.replace(cfg.demo, batch_size=8),
         eval=dataclasses.replace(cfg.eval, n_test_rollouts=1, num_envs=1),
-        log=dataclasses.replace(cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path / "runs"),
-                                progress=False),
+        log=dataclasses.replace(
+            cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path / "runs"), progress=False
+        ),
     )
 
 
@@ -63,8 +65,19 @@ def random_stack2_demos(path, n):
 
 def test_resets_to_demo_states_in_training_never_in_evaluation(tmp_path):
     demos = random_stack2_demos(tmp_path / "d", 3)
-    cfg = cli(["stack2-ours-resets", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
-               "--eval.num-envs", "4", "--log.out-dir", str(tmp_path / "runs")])
+    cfg = cli(
+        [
+            "stack2-ours-resets",
+            "--demo.path",
+            str(tmp_path / "d"),
+            "--demo.reset-prob",
+            "1.0",
+            "--eval.num-envs",
+            "4",
+            "--log.out-dir",
+            str(tmp_path / "runs"),
+        ]
+    )
     c = build(cfg)
     try:
         assert isinstance(c.env.transform, DemoStateReset) and isinstance(c.eval_env, FetchEnv)
@@ -95,10 +108,13 @@ def test_the_demo_reset_fraction_is_counted_wherever_the_env_runs(tmp_path, coll
     import json
 
     random_stack2_demos(tmp_path / "d", 2)
-    cfg = small(cli(["stack2-ours-resets", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
-                     "--train.collector", collector]), tmp_path)
-    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=2),
-                              train=dataclasses.replace(cfg.train, epochs=2))
+    cfg = small(
+        cli(
+            ["stack2-ours-resets", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0", "--train.collector", collector]
+        ),
+        tmp_path,
+    )
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=2), train=dataclasses.replace(cfg.train, epochs=2))
     summary = main(cfg)
     rows = [json.loads(line) for line in (tmp_path / "runs" / summary["run_id"] / "metrics.jsonl").read_text().splitlines()]
     rows = [r for r in rows if r["step"] > 0]  # the epochs (step 0: the starting policy's evaluation)
@@ -123,9 +139,21 @@ def test_a_reverse_curriculum_run_logs_its_schedule_and_a_resume_continues_it(tm
     from torchrl_demo.trainers import read_checkpoint
 
     random_stack2_demos(tmp_path / "d", 2)
-    flags = ["stack2-ours-reverse", "--demo.path", str(tmp_path / "d"), "--demo.reset-prob", "1.0",
-             "--demo.curriculum-step", "20", "--demo.curriculum-window", "1", "--demo.curriculum-threshold", "1.0",
-             "--train.collector", "async"]
+    flags = [
+        "stack2-ours-reverse",
+        "--demo.path",
+        str(tmp_path / "d"),
+        "--demo.reset-prob",
+        "1.0",
+        "--demo.curriculum-step",
+        "20",
+        "--demo.curriculum-window",
+        "1",
+        "--demo.curriculum-threshold",
+        "1.0",
+        "--train.collector",
+        "async",
+    ]
     cfg = small(cli(flags), tmp_path)
     cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, num_envs=2))
     first = main(cfg)
@@ -135,8 +163,9 @@ def test_a_reverse_curriculum_run_logs_its_schedule_and_a_resume_continues_it(tm
     assert 0.0 <= last["train/curriculum_remaining"] <= 1.0 and last["train/curriculum_done"] == 0.0
     assert "train/success_rate_demo_start" in last and "train/success_rate_env_start" not in last  # p = 1
     saved = read_checkpoint(run_dir / "state" / "checkpoint.pt")["extra"]["curriculum"]
-    resumed = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=2),
-                                  log=dataclasses.replace(cfg.log, resume=first["run_id"]))
+    resumed = dataclasses.replace(
+        cfg, train=dataclasses.replace(cfg.train, epochs=2), log=dataclasses.replace(cfg.log, resume=first["run_id"])
+    )
     c = build(resumed, segment=1)
     try:
         for schedule in (c.curriculum, c.env.transform.curriculum):

@@ -32,8 +32,15 @@ def test_sync_refuses_a_directory_that_is_not_a_run(tmp_path, capsys):
 def test_offline_tracker_backs_off_instead_of_paying_every_timeout_then_sync(gate, tmp_path, capsys, sqlite_store):
     """A server that accepts connections and never answers: the first probe costs probe_timeout_s,
     then nothing is attempted until the back-off ends; the run is uploaded afterwards by recipes.sync."""
-    t = MLflowLogger("hung", gate.uri, log_dir=tmp_path / "runs", probe_timeout_s=0.5, retry_after_s=3600.0,
-                     max_retry_after_s=3600.0, sync_command=SYNC_COMMAND)
+    t = MLflowLogger(
+        "hung",
+        gate.uri,
+        log_dir=tmp_path / "runs",
+        probe_timeout_s=0.5,
+        retry_after_s=3600.0,
+        max_retry_after_s=3600.0,
+        sync_command=SYNC_COMMAND,
+    )
     t.log_hparams({"agent.gamma": 0.98})
     gate.hang()
     before = gate.accepted
@@ -116,7 +123,10 @@ def test_unreachable_tracking_server_does_not_stop_training_and_sync_uploads_it(
     # the starting policy's evaluation (step 0) and the epoch's
     assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/success_rate")] == [0, summary["env_steps"]]
     assert sorted(a.path for a in client.list_artifacts(run.info.run_id, "checkpoints")) == [
-        "checkpoints/best.pt", "checkpoints/best_policy.pt", "checkpoints/checkpoint.pt", "checkpoints/policy.pt"
+        "checkpoints/best.pt",
+        "checkpoints/best_policy.pt",
+        "checkpoints/checkpoint.pt",
+        "checkpoints/policy.pt",
     ]
     assert [a.path for a in client.list_artifacts(run.info.run_id, "config")] == ["config/config.json"]
 
@@ -181,9 +191,7 @@ def test_resumed_options_are_tags(gate, tmp_path):
         "resume/1/train.target_success": "None -> 0.99",
     }
     assert run.data.params["train.epochs"] == "1"  # params keep the first segment's values
-    assert [s for s, _ in history(gate.uri, first["run_id"], "train/epoch")] == [
-        first["env_steps"], second["env_steps"]
-    ]
+    assert [s for s, _ in history(gate.uri, first["run_id"], "train/epoch")] == [first["env_steps"], second["env_steps"]]
 
 
 @mujoco
@@ -215,8 +223,12 @@ def test_mlflow_server_serves_the_run_with_video_and_curve(gate, tmp_path, monke
         files = get(f"artifacts/list?run_id={summary['run_id']}&path={folder}").get("files", [])
         listed[folder] = sorted(f["path"] for f in files)
     assert listed == {
-        "checkpoints": ["checkpoints/best.pt", "checkpoints/best_policy.pt", "checkpoints/checkpoint.pt",
-                        "checkpoints/policy.pt"],
+        "checkpoints": [
+            "checkpoints/best.pt",
+            "checkpoints/best_policy.pt",
+            "checkpoints/checkpoint.pt",
+            "checkpoints/policy.pt",
+        ],
         "videos": ["videos/epoch_0001.gif"],
         "config": ["config/config.json"],
     }

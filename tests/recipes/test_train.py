@@ -79,9 +79,14 @@ def custom_config(tmp_path) -> Config:
 def _gl_available() -> bool:
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     probe = subprocess.run(
-        [sys.executable, "-c", "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
-         "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); e.render()"],
-        env=env, capture_output=True,
+        [
+            sys.executable,
+            "-c",
+            "import gymnasium as gym, gymnasium_robotics; gym.register_envs(gymnasium_robotics); "
+            "e = gym.make('FetchReach-v4', render_mode='rgb_array'); e.reset(); e.render()",
+        ],
+        env=env,
+        capture_output=True,
     )
     return probe.returncode == 0
 
@@ -202,8 +207,19 @@ def demo(store, demo_set):
 
 
 def _base_flags(store) -> list[str]:
-    return ["--log.tracking-uri", f"sqlite:///{store}/mlflow.db", "--log.out-dir", str(store / "runs"),
-            "--log.no-progress", "--eval.n-test-rollouts", "2", "--eval.num-envs", "2", "--train.threads", "1"]
+    return [
+        "--log.tracking-uri",
+        f"sqlite:///{store}/mlflow.db",
+        "--log.out-dir",
+        str(store / "runs"),
+        "--log.no-progress",
+        "--eval.n-test-rollouts",
+        "2",
+        "--eval.num-envs",
+        "2",
+        "--train.threads",
+        "1",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -211,8 +227,9 @@ def offline(store):
     """The bc preset, offline, with its default demo set made on first use (in ``store``)."""
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(store)  # default_demo_path is relative: demos/data/reach_100
-        cfg = cli(["reach-bc", *_base_flags(store), "--train.epochs", "2", "--train.cycles", "2",
-                   "--train.updates-per-step", "0.05"])
+        cfg = cli(
+            ["reach-bc", *_base_flags(store), "--train.epochs", "2", "--train.cycles", "2", "--train.updates-per-step", "0.05"]
+        )
         c = build(cfg)  # collects the missing default demo set
         r = run_main(cfg)
     r.c = c
@@ -234,9 +251,12 @@ def bc_her(store, offline):
 @pytest.fixture(scope="module")
 def resumed(store):
     """A 1-epoch run, then resumed (with the default progress bar) for a second epoch."""
-    cfg = _with(custom_config(store), env={"num_envs": 1}, train={"epochs": 1, "cycles": 1, "episodes_per_env": 1,
-                                                                   "state_every": 1, "updates_per_step": 0.1},
-                log={"keep_state": True})
+    cfg = _with(
+        custom_config(store),
+        env={"num_envs": 1},
+        train={"epochs": 1, "cycles": 1, "episodes_per_env": 1, "state_every": 1, "updates_per_step": 0.1},
+        log={"keep_state": True},
+    )
     first = run_main(cfg)
     r = run_main(_with(cfg, train={"epochs": 2}, log={"resume": first.summary["run_id"], "progress": True}))
     r.extra["first"] = first
@@ -255,8 +275,12 @@ def parallel(store):
 def video(store):
     if not _gl_available():
         pytest.skip("no headless OpenGL for the evaluation video")
-    cfg = _with(custom_config(store), env={"num_envs": 1}, train={"cycles": 1, "episodes_per_env": 1, "updates_per_step": 0.1},
-                log={"video_every": 2})  # epochs 1 and 2 of 2: a video after the 2nd only
+    cfg = _with(
+        custom_config(store),
+        env={"num_envs": 1},
+        train={"cycles": 1, "episodes_per_env": 1, "updates_per_step": 0.1},
+        log={"video_every": 2},
+    )  # epochs 1 and 2 of 2: a video after the 2nd only
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))
         return run_main(cfg)
@@ -322,10 +346,13 @@ def stacking(store):
     from tests.recipes.test_stacking import random_stack2_demos
 
     random_stack2_demos(store / "stack2_demos", 2)
-    cfg = _with(custom_config(store), env={"task": "FetchStack2-v0", "reward": "step", "num_envs": 2},
-                agent={"actor": "attention", "clip_target": True},
-                demo={"path": str(store / "stack2_demos"), "reset_prob": 0.5},
-                train={"episodes_per_env": 1, "updates_per_step": 0.03})
+    cfg = _with(
+        custom_config(store),
+        env={"task": "FetchStack2-v0", "reward": "step", "num_envs": 2},
+        agent={"actor": "attention", "clip_target": True},
+        demo={"path": str(store / "stack2_demos"), "reset_prob": 0.5},
+        train={"episodes_per_env": 1, "updates_per_step": 0.03},
+    )
     c = build(cfg)
     yield Result(cfg, c=c)
     _shutdown(c)
@@ -336,8 +363,11 @@ def critic(store):
     """custom_config with the critic options against over-estimation, and the dependencies' notices kept."""
     import logging
 
-    cfg = _with(custom_config(store), agent={"critics": 2, "critic_layer_norm": True, "q_filter_margin": 0.1,
-                                             "critic_weight_decay": 2e-5}, log={"verbose": True})
+    cfg = _with(
+        custom_config(store),
+        agent={"critics": 2, "critic_layer_norm": True, "q_filter_margin": 0.1, "critic_weight_decay": 2e-5},
+        log={"verbose": True},
+    )
     with pytest.MonkeyPatch.context() as mp:
         for name in ("TORCHRL_DEMO_VERBOSE", "RL_LOGGING_LEVEL", "MLFLOW_LOGGING_LEVEL"):
             mp.setenv(name, os.environ.get(name, ""))  # restored after the build
@@ -357,10 +387,20 @@ def curriculum(store):
     from tests.recipes.test_stacking import random_stack2_demos
 
     random_stack2_demos(store / "stack2_demos_c", 2)
-    cfg = _with(custom_config(store), env={"task": "FetchStack2-v0", "num_envs": 2},
-                demo={"path": str(store / "stack2_demos_c"), "reset_prob": 0.5, "curriculum": "reverse",
-                      "curriculum_demos": 1, "curriculum_step": 7, "curriculum_window": 2, "curriculum_threshold": 0.5},
-                train={"episodes_per_env": 1, "updates_per_step": 0.03})
+    cfg = _with(
+        custom_config(store),
+        env={"task": "FetchStack2-v0", "num_envs": 2},
+        demo={
+            "path": str(store / "stack2_demos_c"),
+            "reset_prob": 0.5,
+            "curriculum": "reverse",
+            "curriculum_demos": 1,
+            "curriculum_step": 7,
+            "curriculum_window": 2,
+            "curriculum_threshold": 0.5,
+        },
+        train={"episodes_per_env": 1, "updates_per_step": 0.03},
+    )
     c = build(cfg)
     yield Result(cfg, c=c)
     _shutdown(c)
@@ -368,10 +408,16 @@ def curriculum(store):
 
 def _check_curriculum(r: Result, get) -> bool:
     schedule = r.c.env.transform.curriculum
-    return (schedule == r.c.curriculum and schedule.num_demos == r.cfg.demo.curriculum_demos == 1
-            and schedule.step_size == r.cfg.demo.curriculum_step and schedule.window == r.cfg.demo.curriculum_window
-            and schedule.threshold == r.cfg.demo.curriculum_threshold and schedule.start.tolist() == [50 - 7]
-            and get("stacking").c.env.transform.curriculum is None and get("stacking").c.curriculum is None)
+    return (
+        schedule == r.c.curriculum
+        and schedule.num_demos == r.cfg.demo.curriculum_demos == 1
+        and schedule.step_size == r.cfg.demo.curriculum_step
+        and schedule.window == r.cfg.demo.curriculum_window
+        and schedule.threshold == r.cfg.demo.curriculum_threshold
+        and schedule.start.tolist() == [50 - 7]
+        and get("stacking").c.env.transform.curriculum is None
+        and get("stacking").c.curriculum is None
+    )
 
 
 @pytest.fixture(scope="module")
@@ -413,7 +459,8 @@ def _check_demo_path(r: Result, get) -> bool:
     return (
         len(r.c.demos) == 100  # 2 episodes of 50 steps
         and int(r.c.loss.actor.obs_norm.count) == 100  # the demos fed the normaliser
-        and run.data.tags["demo_set"] == r.cfg.demo.path and run.data.tags["demo_episodes"] == "2"
+        and run.data.tags["demo_set"] == r.cfg.demo.path
+        and run.data.tags["demo_episodes"] == "2"
         and artifacts == ["demos/metadata.json"]
     )
 
@@ -427,13 +474,18 @@ def _check_state_every(r: Result, get) -> bool:
 
 def _check_resume(r: Result, get) -> bool:
     first = r.extra["first"]
-    steps = [m.step for m in mlflow.MlflowClient(r.cfg.log.tracking_uri).get_metric_history(
-        first.summary["run_id"], "eval/success_rate")]
+    steps = [
+        m.step
+        for m in mlflow.MlflowClient(r.cfg.log.tracking_uri).get_metric_history(first.summary["run_id"], "eval/success_rate")
+    ]
     per_epoch = first.summary["env_steps"]
     return (
-        r.summary["run_id"] == first.summary["run_id"] and r.summary["epochs"] == 1
-        and r.summary["history"][0]["train/epoch"] == 2 and r.summary["env_steps"] == 2 * per_epoch
-        and r.summary["updates"] == 2 * first.summary["updates"] and steps == [0, per_epoch, 2 * per_epoch]
+        r.summary["run_id"] == first.summary["run_id"]
+        and r.summary["epochs"] == 1
+        and r.summary["history"][0]["train/epoch"] == 2
+        and r.summary["env_steps"] == 2 * per_epoch
+        and r.summary["updates"] == 2 * first.summary["updates"]
+        and steps == [0, per_epoch, 2 * per_epoch]
     )
 
 
@@ -448,8 +500,7 @@ def _check_init_actor(r: Result, get) -> bool:
     saved = torch.load(r.extra["best"], weights_only=True)["loss"]
     actor = r.c.loss.actor.state_dict()
     same = all(torch.equal(p, saved[f"actor.{name}"]) for name, p in actor.items())
-    targets = all(torch.equal(p, tp) for p, tp in zip(r.c.loss.actor.net.parameters(),
-                                                      r.c.loss.target_actor.net.parameters()))
+    targets = all(torch.equal(p, tp) for p, tp in zip(r.c.loss.actor.net.parameters(), r.c.loss.target_actor.net.parameters()))
     return same and targets and r.cfg.agent.init_actor == str(r.extra["best"])
 
 
@@ -458,120 +509,238 @@ _BAR = re.compile(r"epoch: +\d+%")
 EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]] = {
     "env.task": ("built", lambda r, get: r.c.env.task == r.c.eval_env.task == r.cfg.env.task),
     # the step variant of the stacking task, its reward range (-1, N-1) setting the target clip
-    "env.reward": ("stacking", lambda r, get: r.c.env.task == r.c.eval_env.task == "FetchStack2Step-v0"
-                   and r.c.sampler.reward_fn.reward_range == (-1.0, 1.0)
-                   and r.c.loss.target_range == pytest.approx((-1 / (1 - r.cfg.agent.gamma), 1 / (1 - r.cfg.agent.gamma)))),
+    "env.reward": (
+        "stacking",
+        lambda r, get: (
+            r.c.env.task == r.c.eval_env.task == "FetchStack2Step-v0"
+            and r.c.sampler.reward_fn.reward_range == (-1.0, 1.0)
+            and r.c.loss.target_range == pytest.approx((-1 / (1 - r.cfg.agent.gamma), 1 / (1 - r.cfg.agent.gamma)))
+        ),
+    ),
     "env.num_envs": ("built", lambda r, get: r.c.env.batch_size == torch.Size([r.cfg.env.num_envs])),
-    "env.parallel": ("parallel", lambda r, get: isinstance(r.c.env, ParallelEnv)
-                     and r.c.env.batch_size == torch.Size([r.cfg.env.num_envs])),
+    "env.parallel": (
+        "parallel",
+        lambda r, get: isinstance(r.c.env, ParallelEnv) and r.c.env.batch_size == torch.Size([r.cfg.env.num_envs]),
+    ),
     "env.max_episode_steps": ("wrong_length", lambda r, get: "--env.max-episode-steps 50" in str(r.error)),
     "her.strategy": ("built", lambda r, get: r.c.sampler.strategy == r.cfg.her.strategy),
     "her.k": ("built", lambda r, get: r.c.sampler.k == r.cfg.her.k),
-    "agent.hidden": ("built", lambda r, get: _linear_widths(r.c.loss.actor.net) == [*r.cfg.agent.hidden, 4]
-                     and _linear_widths(r.c.loss.critic.net) == [*r.cfg.agent.hidden, 1]),
+    "agent.hidden": (
+        "built",
+        lambda r, get: (
+            _linear_widths(r.c.loss.actor.net) == [*r.cfg.agent.hidden, 4]
+            and _linear_widths(r.c.loss.critic.net) == [*r.cfg.agent.hidden, 1]
+        ),
+    ),
     "agent.gamma": ("built", lambda r, get: r.c.loss.gamma == r.cfg.agent.gamma),
     "agent.polyak": ("built", lambda r, get: r.c.loss.polyak == r.cfg.agent.polyak),
     "agent.actor_lr": ("built", lambda r, get: r.c.optim.actor.param_groups[0]["lr"] == r.cfg.agent.actor_lr),
     "agent.critic_lr": ("built", lambda r, get: r.c.optim.critic.param_groups[0]["lr"] == r.cfg.agent.critic_lr),
-    "agent.weight_decay": ("built", lambda r, get: all(
-        o.param_groups[0]["weight_decay"] == r.cfg.agent.weight_decay for o in (r.c.optim.actor, r.c.optim.critic))),
+    "agent.weight_decay": (
+        "built",
+        lambda r, get: all(
+            o.param_groups[0]["weight_decay"] == r.cfg.agent.weight_decay for o in (r.c.optim.actor, r.c.optim.critic)
+        ),
+    ),
     # the critic's own, beside the actor's agent.weight_decay
-    "agent.critic_weight_decay": ("critic", lambda r, get: r.c.optim.critic.param_groups[0]["weight_decay"]
-                                  == r.cfg.agent.critic_weight_decay != r.c.optim.actor.param_groups[0]["weight_decay"]),
-    "agent.critics": ("critic", lambda r, get: type(r.c.loss.critic.net).__name__ == "QEnsemble"
-                      and len(r.c.loss.critic.net.nets) == r.cfg.agent.critics
-                      and len(r.c.loss.target_critic.net.nets) == r.cfg.agent.critics),
-    "agent.critic_layer_norm": ("critic", lambda r, get: all(
-        any(isinstance(m, torch.nn.LayerNorm) for m in net) for net in r.c.loss.critic.net.nets)
-        and not any(isinstance(m, torch.nn.LayerNorm) for m in r.c.loss.actor.net.modules())),
+    "agent.critic_weight_decay": (
+        "critic",
+        lambda r, get: (
+            r.c.optim.critic.param_groups[0]["weight_decay"]
+            == r.cfg.agent.critic_weight_decay
+            != r.c.optim.actor.param_groups[0]["weight_decay"]
+        ),
+    ),
+    "agent.critics": (
+        "critic",
+        lambda r, get: (
+            type(r.c.loss.critic.net).__name__ == "QEnsemble"
+            and len(r.c.loss.critic.net.nets) == r.cfg.agent.critics
+            and len(r.c.loss.target_critic.net.nets) == r.cfg.agent.critics
+        ),
+    ),
+    "agent.critic_layer_norm": (
+        "critic",
+        lambda r, get: (
+            all(any(isinstance(m, torch.nn.LayerNorm) for m in net) for net in r.c.loss.critic.net.nets)
+            and not any(isinstance(m, torch.nn.LayerNorm) for m in r.c.loss.actor.net.modules())
+        ),
+    ),
     "agent.q_filter_margin": ("critic", lambda r, get: r.c.loss.q_filter_margin == r.cfg.agent.q_filter_margin),
     "agent.action_l2": ("built", lambda r, get: r.c.loss.action_l2 == r.cfg.agent.action_l2),
     # on (the default) the clip follows the task reward's range: [-1/(1-gamma), 0] on Fetch
-    "agent.clip_target": ("built", lambda r, get: r.c.loss.target_range is None and not r.cfg.agent.clip_target
-                          and get("bc_her").c.loss.target_range == pytest.approx((-1 / (1 - 0.98), 0.0))),
+    "agent.clip_target": (
+        "built",
+        lambda r, get: (
+            r.c.loss.target_range is None
+            and not r.cfg.agent.clip_target
+            and get("bc_her").c.loss.target_range == pytest.approx((-1 / (1 - 0.98), 0.0))
+        ),
+    ),
     "agent.norm_eps": ("built", lambda r, get: r.c.loss.actor.obs_norm.eps == r.cfg.agent.norm_eps),
     "agent.norm_clip": ("built", lambda r, get: r.c.loss.actor.goal_norm.clip == r.cfg.agent.norm_clip),
     "agent.lambda_rl": ("demo", lambda r, get: r.c.loss.lambda_rl == r.cfg.agent.lambda_rl),
     "agent.lambda_bc": ("demo", lambda r, get: r.c.loss.lambda_bc == r.cfg.agent.lambda_bc and "loss/bc" in r.last),
     # without the filter every demo row is cloned
-    "agent.q_filter": ("demo", lambda r, get: r.c.loss.q_filter == r.cfg.agent.q_filter
-                       and r.last["train/bc_accept"] == 1.0),
+    "agent.q_filter": ("demo", lambda r, get: r.c.loss.q_filter == r.cfg.agent.q_filter and r.last["train/bc_accept"] == 1.0),
     "agent.bc_reduction": ("offline", lambda r, get: r.c.loss.bc_reduction == r.cfg.agent.bc_reduction),
     "agent.init_actor": ("bc_her", _check_init_actor),
-    "agent.actor": ("stacking", lambda r, get: type(r.c.loss.actor.net).__name__ == "BlockAttentionNet"
-                    and r.c.loss.actor.net.n_blocks == 2 and type(r.c.loss.target_actor.net).__name__ == "BlockAttentionNet"),
+    "agent.actor": (
+        "stacking",
+        lambda r, get: (
+            type(r.c.loss.actor.net).__name__ == "BlockAttentionNet"
+            and r.c.loss.actor.net.n_blocks == 2
+            and type(r.c.loss.target_actor.net).__name__ == "BlockAttentionNet"
+        ),
+    ),
     "explore.noise": ("built", lambda r, get: r.c.explore_policy.module[1].noise == r.cfg.explore.noise),
     "explore.noise_scale": ("built", lambda r, get: r.c.explore_policy.module[1].noise_scale == r.cfg.explore.noise_scale),
     "explore.random_eps": ("built", lambda r, get: r.c.explore_policy.module[1].random_eps == r.cfg.explore.random_eps),
     "demo.path": ("demo", _check_demo_path),
     # on the training env only: evaluation episodes start from the env's own resets
-    "demo.reset_prob": ("stacking", lambda r, get: type(r.c.env.transform).__name__ == "DemoStateReset"
-                        and r.c.env.transform.p == r.cfg.demo.reset_prob and type(r.c.eval_env).__name__ == "FetchEnv"),
+    "demo.reset_prob": (
+        "stacking",
+        lambda r, get: (
+            type(r.c.env.transform).__name__ == "DemoStateReset"
+            and r.c.env.transform.p == r.cfg.demo.reset_prob
+            and type(r.c.eval_env).__name__ == "FetchEnv"
+        ),
+    ),
     "demo.curriculum": ("curriculum", _check_curriculum),
     "demo.curriculum_demos": ("curriculum", _check_curriculum),
     "demo.curriculum_step": ("curriculum", _check_curriculum),
     "demo.curriculum_window": ("curriculum", _check_curriculum),
     "demo.curriculum_threshold": ("curriculum", _check_curriculum),
     "demo.batch_size": ("demo", lambda r, get: r.c.demos._batch_size == r.last["train/demo_rows"] == r.cfg.demo.batch_size),
-    "demo.collect_missing": ("offline", lambda r, get: json.loads(
-        (r.extra["demo_dir"] / "metadata.json").read_text())["num_episodes"] == 100),
-    "train.epochs": ("ran", lambda r, get: [h["train/epoch"] for h in r.summary["history"]] == [1, 2] == list(
-        range(1, r.cfg.train.epochs + 1))),
-    "train.cycles": ("ran", lambda r, get: r.summary["env_steps"] == r.cfg.train.epochs * r.cfg.train.cycles * (
-        r.cfg.env.num_envs * r.cfg.train.episodes_per_env * r.cfg.env.max_episode_steps)),
-    "train.episodes_per_env": ("built", lambda r, get: r.c.collector.requested_frames_per_batch
-                               == r.cfg.env.num_envs * r.cfg.train.episodes_per_env * 50
-                               and r.c.collector.total_frames == r.c.collector.requested_frames_per_batch
-                               * r.cfg.train.cycles * r.cfg.train.epochs),
+    "demo.collect_missing": (
+        "offline",
+        lambda r, get: json.loads((r.extra["demo_dir"] / "metadata.json").read_text())["num_episodes"] == 100,
+    ),
+    "train.epochs": (
+        "ran",
+        lambda r, get: [h["train/epoch"] for h in r.summary["history"]] == [1, 2] == list(range(1, r.cfg.train.epochs + 1)),
+    ),
+    "train.cycles": (
+        "ran",
+        lambda r, get: (
+            r.summary["env_steps"]
+            == r.cfg.train.epochs
+            * r.cfg.train.cycles
+            * (r.cfg.env.num_envs * r.cfg.train.episodes_per_env * r.cfg.env.max_episode_steps)
+        ),
+    ),
+    "train.episodes_per_env": (
+        "built",
+        lambda r, get: (
+            r.c.collector.requested_frames_per_batch == r.cfg.env.num_envs * r.cfg.train.episodes_per_env * 50
+            and r.c.collector.total_frames == r.c.collector.requested_frames_per_batch * r.cfg.train.cycles * r.cfg.train.epochs
+        ),
+    ),
     # updates = ratio x env steps (here 3 per cycle, 12 in all)
-    "train.updates_per_step": ("ran", lambda r, get: r.summary["updates"]
-                               == round(r.cfg.train.updates_per_step * r.summary["env_steps"]) == 12),
+    "train.updates_per_step": (
+        "ran",
+        lambda r, get: r.summary["updates"] == round(r.cfg.train.updates_per_step * r.summary["env_steps"]) == 12,
+    ),
     "train.batch_size": ("built", lambda r, get: r.c.buffer._batch_size == r.cfg.train.batch_size),
     "train.buffer_size": ("built", lambda r, get: r.c.buffer.storage.max_size == r.cfg.train.buffer_size),
     "train.target_success": ("demo", lambda r, get: r.summary["epochs"] == 1 < r.cfg.train.epochs),
     # offline: no env steps, no collector, metrics against the update count
-    "train.collect": ("offline", lambda r, get: r.c.collector is None and r.summary["env_steps"] == 0
-                      and [m.step for m in mlflow.MlflowClient(r.cfg.log.tracking_uri).get_metric_history(
-                          r.summary["run_id"], "eval/success_rate")] == [0, 10, 20]
-                      and "train/success_rate" not in r.last and "loss/value" not in r.last),
+    "train.collect": (
+        "offline",
+        lambda r, get: (
+            r.c.collector is None
+            and r.summary["env_steps"] == 0
+            and [
+                m.step
+                for m in mlflow.MlflowClient(r.cfg.log.tracking_uri).get_metric_history(r.summary["run_id"], "eval/success_rate")
+            ]
+            == [0, 10, 20]
+            and "train/success_rate" not in r.last
+            and "loss/value" not in r.last
+        ),
+    ),
     "train.seed": ("built", _check_seed),
     # a worker process collects, and the run is the one its config describes
-    "train.collector": ("fast", lambda r, get: type(r.c.collector).__name__ == "MultiAsyncCollector"
-                        and r.summary["env_steps"] == get("ran").summary["env_steps"]
-                        and r.summary["updates"] == get("ran").summary["updates"]),
-    "train.device": ("gpu", lambda r, get: all(p.device.type == "cuda" for p in r.c.loss.parameters())
-                     and r.c.buffer.storage.device == torch.device("cpu") and r.summary["env_steps"] > 0),
+    "train.collector": (
+        "fast",
+        lambda r, get: (
+            type(r.c.collector).__name__ == "MultiAsyncCollector"
+            and r.summary["env_steps"] == get("ran").summary["env_steps"]
+            and r.summary["updates"] == get("ran").summary["updates"]
+        ),
+    ),
+    "train.device": (
+        "gpu",
+        lambda r, get: (
+            all(p.device.type == "cuda" for p in r.c.loss.parameters())
+            and r.c.buffer.storage.device == torch.device("cpu")
+            and r.summary["env_steps"] > 0
+        ),
+    ),
     # same run as ``ran`` but for the matrix products' precision: close, not equal
-    "train.precision": ("bf16", lambda r, get: r.last["loss/value"] != get("ran").last["loss/value"]
-                        and r.last["train/q_value"] == pytest.approx(get("ran").last["train/q_value"], rel=0.2, abs=0.05)),
-    "ray.workers": ("ray_cluster", lambda r, get: len(r.extra["create_env_fn"]) == 3
-                    and r.extra["frames_per_batch"] == 3 * r.cfg.env.num_envs * r.cfg.train.episodes_per_env * 50),
+    "train.precision": (
+        "bf16",
+        lambda r, get: (
+            r.last["loss/value"] != get("ran").last["loss/value"]
+            and r.last["train/q_value"] == pytest.approx(get("ran").last["train/q_value"], rel=0.2, abs=0.05)
+        ),
+    ),
+    "ray.workers": (
+        "ray_cluster",
+        lambda r, get: (
+            len(r.extra["create_env_fn"]) == 3
+            and r.extra["frames_per_batch"] == 3 * r.cfg.env.num_envs * r.cfg.train.episodes_per_env * 50
+        ),
+    ),
     "ray.address": ("ray_cluster", lambda r, get: r.extra["ray_init_config"]["address"] == "10.1.2.3:6379"),
     "train.threads": ("built", lambda r, get: r.threads == r.cfg.train.threads),
     "train.state_every": ("ran", _check_state_every),
     "eval.n_test_rollouts": ("ran", lambda r, get: r.last["eval/episodes"] == r.cfg.eval.n_test_rollouts),
     "eval.num_envs": ("built", lambda r, get: r.c.eval_env.batch_size == torch.Size([r.cfg.eval.num_envs])),
     # the run is found in that store
-    "log.tracking_uri": ("ran", lambda r, get: r.summary["tracking_uri"] == r.cfg.log.tracking_uri
-                         and r.run.info.run_id == r.summary["run_id"]),
-    "log.experiment": ("ran", lambda r, get: mlflow.MlflowClient(r.cfg.log.tracking_uri).get_experiment(
-        r.run.info.experiment_id).name == r.cfg.log.experiment),
+    "log.tracking_uri": (
+        "ran",
+        lambda r, get: r.summary["tracking_uri"] == r.cfg.log.tracking_uri and r.run.info.run_id == r.summary["run_id"],
+    ),
+    "log.experiment": (
+        "ran",
+        lambda r, get: (
+            mlflow.MlflowClient(r.cfg.log.tracking_uri).get_experiment(r.run.info.experiment_id).name == r.cfg.log.experiment
+        ),
+    ),
     "log.run_name": ("ran", lambda r, get: r.run.info.run_name == r.cfg.log.run_name),
     "log.method": ("ran", lambda r, get: r.run.data.tags["method"] == r.cfg.log.method),
     # the preset tag, and the variant the report groups by: the preset and the flags that differ from it
-    "log.preset": ("ran", lambda r, get: r.run.data.tags["preset"] == r.cfg.log.preset
-                   and r.run.data.tags["variant"].startswith("reach-her --agent.action-l2 0.5 ")),
-    "log.verbose": ("critic", lambda r, get: r.extra["env"]["RL_LOGGING_LEVEL"] == "INFO"
-                    and r.extra["levels"] == {"torchrl": 20, "mlflow": 20}),
+    "log.preset": (
+        "ran",
+        lambda r, get: (
+            r.run.data.tags["preset"] == r.cfg.log.preset
+            and r.run.data.tags["variant"].startswith("reach-her --agent.action-l2 0.5 ")
+        ),
+    ),
+    "log.verbose": (
+        "critic",
+        lambda r, get: r.extra["env"]["RL_LOGGING_LEVEL"] == "INFO" and r.extra["levels"] == {"torchrl": 20, "mlflow": 20},
+    ),
     "log.group": ("ran", lambda r, get: r.run.data.tags["group"] == r.cfg.log.group),
     "log.out_dir": ("ran", lambda r, get: (Path(r.cfg.log.out_dir) / r.summary["run_id"] / "checkpoint.pt").exists()),
     # no bar; the default draws one (the resumed scenario keeps it)
-    "log.progress": ("ran", lambda r, get: not _BAR.search(r.stderr) and get("resumed").cfg.log.progress
-                     and _BAR.search(get("resumed").stderr) is not None),
+    "log.progress": (
+        "ran",
+        lambda r, get: (
+            not _BAR.search(r.stderr) and get("resumed").cfg.log.progress and _BAR.search(get("resumed").stderr) is not None
+        ),
+    ),
     "log.video_every": ("video", _check_video),
     # a finished run without its state; the default keeps it for a later --log.resume
-    "log.keep_state": ("ran", lambda r, get: not (r.run_dir / "state").exists() and (r.run_dir / "best.pt").exists()
-                       and (get("resumed").run_dir / "state").exists()),
+    "log.keep_state": (
+        "ran",
+        lambda r, get: (
+            not (r.run_dir / "state").exists()
+            and (r.run_dir / "best.pt").exists()
+            and (get("resumed").run_dir / "state").exists()
+        ),
+    ),
     "log.resume": ("resumed", _check_resume),
 }
 
@@ -594,8 +763,16 @@ def test_a_run_logs_its_config_metrics_and_artifacts(ran):
     assert run.data.tags["task"] == "FetchReach-v4" and run.data.tags["seed"] == "7"
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", run.data.tags["git_commit"])
     assert run.data.params == {k: str(v) for k, v in flatten(ran.cfg).items()}
-    for key in ("eval/success_rate", "train/success_rate", "loss/actor", "loss/value", "train/q_value",
-                "train/env_steps", "train/updates", "time/steps_per_second"):
+    for key in (
+        "eval/success_rate",
+        "train/success_rate",
+        "loss/actor",
+        "loss/value",
+        "train/q_value",
+        "train/env_steps",
+        "train/updates",
+        "time/steps_per_second",
+    ):
         assert key in run.data.metrics, key
     client = mlflow.MlflowClient(ran.cfg.log.tracking_uri)
     artifacts = [a.path for a in client.list_artifacts(run_id, "checkpoints")]
@@ -608,9 +785,12 @@ def test_a_run_logs_its_config_metrics_and_artifacts(ran):
 def test_updates_per_cycle_follow_the_env_steps(store):
     """The update-to-data ratio is the option: twice the envs (or episodes per env) collect twice the
     env steps per cycle and make twice the updates; the default is baselines' 40 per 100 env steps."""
-    base = _with(custom_config(store), env={"num_envs": 1}, train={"epochs": 1, "cycles": 1, "episodes_per_env": 1,
-                                                                    "updates_per_step": Config().train.updates_per_step},
-                 eval={"n_test_rollouts": 1, "num_envs": 1})
+    base = _with(
+        custom_config(store),
+        env={"num_envs": 1},
+        train={"epochs": 1, "cycles": 1, "episodes_per_env": 1, "updates_per_step": Config().train.updates_per_step},
+        eval={"n_test_rollouts": 1, "num_envs": 1},
+    )
     runs = [main(_with(base, env={"num_envs": n})) for n in (1, 2)]
     assert [s["env_steps"] for s in runs] == [50, 100] and [s["updates"] for s in runs] == [20, 40]
     assert _with(base, env={"num_envs": 2}).updates_per_cycle() == 40 == 2 * base.updates_per_cycle()
@@ -649,13 +829,29 @@ def test_method_presets_differ_only_where_the_paper_says():
         "no-qfilter": {"agent.q_filter": False, "log.method": "no_qfilter"},
         "no-her": {"her.k": 0.0, "log.method": "no_her"},
         "ours-resets": {"demo.reset_prob": 0.5, "log.method": "ours_resets"},
-        "ours-reverse": {"demo.reset_prob": 0.5, "demo.curriculum": "reverse", "demo.curriculum_demos": 20,
-                         "log.method": "ours_reverse"},
-        "ours-baselines": {"explore.noise": "gaussian", "explore.noise_scale": 0.2, "explore.random_eps": 0.3,
-                           "log.method": "ours_baselines"},
-        "bc": {"her.k": 0.0, "agent.lambda_rl": 0.0, "agent.lambda_bc": 1.0, "agent.q_filter": False,
-               "agent.bc_reduction": "mean", "train.collect": False, "train.epochs": 20, "train.cycles": 10,
-               "log.method": "bc"},
+        "ours-reverse": {
+            "demo.reset_prob": 0.5,
+            "demo.curriculum": "reverse",
+            "demo.curriculum_demos": 20,
+            "log.method": "ours_reverse",
+        },
+        "ours-baselines": {
+            "explore.noise": "gaussian",
+            "explore.noise_scale": 0.2,
+            "explore.random_eps": 0.3,
+            "log.method": "ours_baselines",
+        },
+        "bc": {
+            "her.k": 0.0,
+            "agent.lambda_rl": 0.0,
+            "agent.lambda_bc": 1.0,
+            "agent.q_filter": False,
+            "agent.bc_reduction": "mean",
+            "train.collect": False,
+            "train.epochs": 20,
+            "train.cycles": 10,
+            "log.method": "bc",
+        },
     }
     for name, changes in expected.items():
         cfg = flatten(cli([f"pick-and-place-{name}"]))
@@ -664,11 +860,25 @@ def test_method_presets_differ_only_where_the_paper_says():
     # bc-her needs a checkpoint that exists (any file: only build() reads it)
     bc_her = flatten(cli(["pick-and-place-bc-her", "--agent.init-actor", __file__]))
     assert {k: v for k, v in bc_her.items() if her[k] != v and k != "log.preset"} == {
-        "log.method": "bc_her", "agent.init_actor": __file__}
+        "log.method": "bc_her",
+        "agent.init_actor": __file__,
+    }
     paper = flatten(cli(["pick-and-place-ours-paper"]))
     assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == (256,) * 4 and paper["agent.lambda_bc"] is None
-    assert set(METHODS) == {"her", "ours", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "paper", "ours-paper",
-                            "ours-resets", "ours-baselines", "ours-reverse"}
+    assert set(METHODS) == {
+        "her",
+        "ours",
+        "bc",
+        "bc-her",
+        "no-bc",
+        "no-qfilter",
+        "no-her",
+        "paper",
+        "ours-paper",
+        "ours-resets",
+        "ours-baselines",
+        "ours-reverse",
+    }
     # ours-baselines explores as her does
     base = flatten(cli(["pick-and-place-ours-baselines"]))
     assert all(base[f"explore.{k}"] == her[f"explore.{k}"] for k in ("noise", "noise_scale", "random_eps"))
@@ -713,8 +923,15 @@ def test_cli_presets_and_overrides():
     cfg = cli(["push-paper", "--train.batch-size", "512", "--her.k", "2"])
     assert cfg.env.task == "FetchPush-v4" and cfg.agent.hidden == (256, 256, 256, 256)
     assert cfg.train.batch_size == 512 and cfg.her.k == 2.0 and cfg.explore.noise == "uniform"
-    assert set(presets()) >= {"reach-her", "push-her", "slide-paper", "pick-and-place-paper", "pick-and-place-ours", "push-bc",
-                              "slide-no-her"}
+    assert set(presets()) >= {
+        "reach-her",
+        "push-her",
+        "slide-paper",
+        "pick-and-place-paper",
+        "pick-and-place-ours",
+        "push-bc",
+        "slide-no-her",
+    }
 
 
 def test_help_documents_every_option():
@@ -729,9 +946,7 @@ def test_help_documents_every_option():
 @pytest.mark.slow
 def test_ddpg_her_learns_fetch_reach(tmp_path):
     cfg = reach_ci()
-    cfg.log = dataclasses.replace(
-        cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path), progress=False
-    )
+    cfg.log = dataclasses.replace(cfg.log, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out_dir=str(tmp_path), progress=False)
     summary = main(cfg)
     assert summary["best_success"] >= 0.9, summary["history"][-1]
 
@@ -778,8 +993,17 @@ def test_evaluate_counts_the_blocks_at_their_goals_at_the_final_step():
             achieved[2, -1] = 0.02
             success = torch.zeros(3, steps)
             success[2, -1] = 1
-            return TensorDict({"next": {"is_success": success, "reward": torch.zeros(3, steps, 1),
-                                        "achieved_goal": achieved, "desired_goal": desired}}, [3, steps])
+            return TensorDict(
+                {
+                    "next": {
+                        "is_success": success,
+                        "reward": torch.zeros(3, steps, 1),
+                        "achieved_goal": achieved,
+                        "desired_goal": desired,
+                    }
+                },
+                [3, steps],
+            )
 
     out = evaluate(Ending(), None, 3, 4, reward_fn=StackReward(2))
     assert out["blocks_at_goal"] == 1.0 and out["success_rate"] == 1 / 3
@@ -806,8 +1030,12 @@ def test_a_run_fills_mlflow_context_tags_and_records_its_config_and_checkpoints(
     assert config == ["config/config.json"]
     assert json.loads((ran.run_dir / "config.json").read_text())["agent.gamma"] == ran.cfg.agent.gamma
     checkpoints = sorted(a.path for a in client.list_artifacts(ran.summary["run_id"], "checkpoints"))
-    assert checkpoints == ["checkpoints/best.pt", "checkpoints/best_policy.pt", "checkpoints/checkpoint.pt",
-                           "checkpoints/policy.pt"]
+    assert checkpoints == [
+        "checkpoints/best.pt",
+        "checkpoints/best_policy.pt",
+        "checkpoints/checkpoint.pt",
+        "checkpoints/policy.pt",
+    ]
 
 
 def test_the_demo_set_is_recorded_with_a_content_hash(demo, tmp_path):
@@ -819,8 +1047,11 @@ def test_the_demo_set_is_recorded_with_a_content_hash(demo, tmp_path):
     assert tags["demo_sha256"] == demo_set_digest(demo.cfg.demo.path) and tags["demo_task"] == "FetchReach-v4"
     (dataset,) = [d.dataset for d in demo.run.inputs.dataset_inputs]  # MLflow's Datasets column
     assert dataset.digest == tags["demo_sha256"][:36] and dataset.source == demo.cfg.demo.path
-    assert json.loads(dataset.profile) == {"task": "FetchReach-v4", "episodes": 2,
-                                           "success_rate": float(tags["demo_success_rate"])}
+    assert json.loads(dataset.profile) == {
+        "task": "FetchReach-v4",
+        "episodes": 2,
+        "success_rate": float(tags["demo_success_rate"]),
+    }
     copy = tmp_path / "copy"
     shutil.copytree(demo.cfg.demo.path, copy)
     assert demo_set_digest(copy) == tags["demo_sha256"]  # the contents, not the path

@@ -173,9 +173,26 @@ def mlflow_server(_empty_store):
     log = (root / "server.log").open("w")
     server = subprocess.Popen(
         # --port is required by the CLI but unused: uvicorn listens on the unix socket instead
-        [mlflow_bin, "server", "--backend-store-uri", store_uri, "--artifacts-destination", str(root / "artifacts"),
-         "--host", "127.0.0.1", "--port", "5000", "--workers", "1", "--uvicorn-opts", f"--uds {sock}"],
-        cwd=root, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,  # its own process group
+        [
+            mlflow_bin,
+            "server",
+            "--backend-store-uri",
+            store_uri,
+            "--artifacts-destination",
+            str(root / "artifacts"),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "5000",
+            "--workers",
+            "1",
+            "--uvicorn-opts",
+            f"--uds {sock}",
+        ],
+        cwd=root,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,  # its own process group
     )
     gate = None
     try:

@@ -22,8 +22,14 @@ NORM_BUFFERS = ("sum", "sumsq", "count", "mean", "std")
 def env_networks(env: PointGoalEnv, **kwargs):
     """``(policy, actor, critic)`` sized from the env's specs, as recipes/build.py's make_networks."""
     obs, action = env.observation_spec_unbatched, env.action_spec_unbatched
-    return make_actor_critic(obs["observation"].shape[-1], obs["desired_goal"].shape[-1], action.space.low,
-                             action.space.high, hidden=(32, 32), **kwargs)
+    return make_actor_critic(
+        obs["observation"].shape[-1],
+        obs["desired_goal"].shape[-1],
+        action.space.low,
+        action.space.high,
+        hidden=(32, 32),
+        **kwargs,
+    )
 
 
 def fit_normalizers(actor: GoalActor, obs: torch.Tensor, goal: torch.Tensor) -> None:
@@ -88,9 +94,12 @@ def test_constructor_arguments_are_saved_not_assumed(tmp_path):
     n_blocks, action_dim = 2, 4
     obs_dim, goal_dim = stack_obs_dim(n_blocks), 3 * n_blocks
     net = BlockAttentionNet(n_blocks, action_dim, query_hidden=(16,), hidden=(32, 24))
-    actor = GoalActor(net, RunningNormalizer(obs_dim, eps=0.05, clip=3.0, clip_input=50.0),
-                      RunningNormalizer(goal_dim, eps=0.2, clip=2.0, clip_input=10.0),
-                      _ActionScale(torch.tensor([-1.0, -2.0, 0.0, -0.5]), torch.tensor([1.0, 2.0, 3.0, 0.5])))
+    actor = GoalActor(
+        net,
+        RunningNormalizer(obs_dim, eps=0.05, clip=3.0, clip_input=50.0),
+        RunningNormalizer(goal_dim, eps=0.2, clip=2.0, clip_input=10.0),
+        _ActionScale(torch.tensor([-1.0, -2.0, 0.0, -0.5]), torch.tensor([1.0, 2.0, 3.0, 0.5])),
+    )
     g = torch.Generator().manual_seed(0)
     obs, goal = torch.randn(256, obs_dim, generator=g), torch.randn(256, goal_dim, generator=g)
     fit_normalizers(actor, obs, goal)
@@ -112,8 +121,17 @@ def test_a_recipe_checkpoint_loads_as_a_policy(tmp_path, kind):
     n_blocks = 4
     obs_dim, goal_dim = (stack_obs_dim(n_blocks), 3 * n_blocks) if kind == "attention" else (5, 3)
     policy, actor, critic = make_actor_critic(
-        obs_dim, goal_dim, -torch.ones(4), torch.ones(4), hidden=(32, 32), norm_eps=0.02, norm_clip=4.0, actor=kind,
-        n_blocks=n_blocks if kind == "attention" else None, critics=2, critic_layer_norm=True,
+        obs_dim,
+        goal_dim,
+        -torch.ones(4),
+        torch.ones(4),
+        hidden=(32, 32),
+        norm_eps=0.02,
+        norm_clip=4.0,
+        actor=kind,
+        n_blocks=n_blocks if kind == "attention" else None,
+        critics=2,
+        critic_layer_norm=True,
     )
     g = torch.Generator().manual_seed(1)
     obs, goal = torch.randn(128, obs_dim, generator=g), torch.randn(128, goal_dim, generator=g)
@@ -147,8 +165,9 @@ def test_bad_files_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match=r"foreign\.pt is neither a policy file .* nor a torchrl-demo checkpoint"):
         load_policy(foreign)
     loss = GoalDDPGLoss(actor, critic)
-    no_config = save_checkpoint(tmp_path / "no_config.pt", loss=loss, optim=DDPGOptimizers.adam(
-        loss, actor_lr=1e-3, critic_lr=1e-3), extra={"epoch": 1})
+    no_config = save_checkpoint(
+        tmp_path / "no_config.pt", loss=loss, optim=DDPGOptimizers.adam(loss, actor_lr=1e-3, critic_lr=1e-3), extra={"epoch": 1}
+    )
     with pytest.raises(ValueError, match=r"no_config\.pt has no agent\.norm_eps, agent\.norm_clip"):
         load_policy(no_config)
     state = torch.load(good, weights_only=True)
@@ -160,8 +179,7 @@ def test_bad_files_are_clear_errors(tmp_path):
 
 def test_actors_the_arguments_cannot_describe_are_refused_when_saving(tmp_path):
     policy, actor, _ = env_networks(PointGoalEnv())
-    tanh = GoalActor(nn.Sequential(nn.Linear(5, 8), nn.Tanh(), nn.Linear(8, 2)), actor.obs_norm, actor.goal_norm,
-                     actor.scale)
+    tanh = GoalActor(nn.Sequential(nn.Linear(5, 8), nn.Tanh(), nn.Linear(8, 2)), actor.obs_norm, actor.goal_norm, actor.scale)
     with pytest.raises(TypeError, match="not one its constructor arguments rebuild"):
         save_policy(tmp_path / "tanh.pt", tanh)
     explore = TensorDictSequential(policy, GoalExploration(-torch.ones(2), torch.ones(2)))

@@ -40,11 +40,20 @@ def _episodes(n: int, seed: int) -> TensorDict:
     reward = -(torch.rand(rows, 1, generator=g) > 0.3).float()
     return TensorDict(
         {
-            "observation": obs, "achieved_goal": ag, "desired_goal": goal,
+            "observation": obs,
+            "achieved_goal": ag,
+            "desired_goal": goal,
             "action": torch.rand(rows, 4, generator=g) * 2 - 1,
-            "next": {"observation": next_obs, "achieved_goal": next_ag, "desired_goal": goal.clone(),
-                     "reward": reward, "done": done, "terminated": torch.zeros_like(done), "truncated": done.clone(),
-                     "is_success": (reward == 0).float()},
+            "next": {
+                "observation": next_obs,
+                "achieved_goal": next_ag,
+                "desired_goal": goal.clone(),
+                "reward": reward,
+                "done": done,
+                "terminated": torch.zeros_like(done),
+                "truncated": done.clone(),
+                "is_success": (reward == 0).float(),
+            },
         },
         [rows],
     )
@@ -54,7 +63,9 @@ def _setup(seed: int = 0, with_demos: bool = True):
     torch.manual_seed(seed)
     reward_fn = SparseGoalReward(0.5)
     buffer = TensorDictReplayBuffer(
-        storage=PackedTensorStorage(1000), sampler=HERSampler(reward_fn, k=4.0), batch_size=32,
+        storage=PackedTensorStorage(1000),
+        sampler=HERSampler(reward_fn, k=4.0),
+        batch_size=32,
         generator=torch.Generator().manual_seed(1),
     )
     buffer.extend(_episodes(20, seed=2))
@@ -65,8 +76,14 @@ def _setup(seed: int = 0, with_demos: bool = True):
     # normaliser statistics that matter (not the identity)
     actor.obs_norm.update(torch.randn(200, OBS) * 3 + 1)
     actor.goal_norm.update(torch.randn(200, GOAL) * 2)
-    loss = GoalDDPGLoss(actor, critic, target_range=(-50.0, 0.0), lambda_rl=1e-3 if with_demos else 1.0,
-                        lambda_bc=None if with_demos else 0.0, polyak=0.9)
+    loss = GoalDDPGLoss(
+        actor,
+        critic,
+        target_range=(-50.0, 0.0),
+        lambda_rl=1e-3 if with_demos else 1.0,
+        lambda_bc=None if with_demos else 0.0,
+        polyak=0.9,
+    )
     optim = DDPGOptimizers.adam(loss, actor_lr=1e-3, critic_lr=1e-3)
     return loss, optim, buffer, demos
 

@@ -105,8 +105,10 @@ def check_ray_address(address: str, timeout: float = 5.0) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=timeout).close()
     except OSError as err:
-        raise ValueError(f"no Ray head answers at {host}:{port} ({err.strerror or err}); start one with "
-                         "`ray start --head` or pass the address it printed") from None
+        raise ValueError(
+            f"no Ray head answers at {host}:{port} ({err.strerror or err}); start one with "
+            "`ray start --head` or pass the address it printed"
+        ) from None
 
 
 def worker_env_fns(
@@ -138,8 +140,12 @@ def worker_env_fns(
     streams = seeds.env_seeds("train_env", num_workers * num_envs, segment)
     return [
         functools.partial(
-            make_fetch_env, task, num_envs=num_envs, seed=streams[w * num_envs : (w + 1) * num_envs],
-            demo_reset=None if demo_reset is None else demo_reset.for_worker(w), **env_kwargs,
+            make_fetch_env,
+            task,
+            num_envs=num_envs,
+            seed=streams[w * num_envs : (w + 1) * num_envs],
+            demo_reset=None if demo_reset is None else demo_reset.for_worker(w),
+            **env_kwargs,
         )
         for w in range(num_workers)
     ]
@@ -244,8 +250,7 @@ def make_ray_collector(
         raise ValueError(f"make_ray_collector: total_frames must be >= 1, got {total_frames}.")
     if num_cpus_per_worker < 1 or torch_threads < 1:
         raise ValueError(
-            f"make_ray_collector: num_cpus_per_worker and torch_threads must be >= 1, got {num_cpus_per_worker}, "
-            f"{torch_threads}."
+            f"make_ray_collector: num_cpus_per_worker and torch_threads must be >= 1, got {num_cpus_per_worker}, {torch_threads}."
         )
     devices = sorted({str(t.device) for t in (*policy.parameters(), *policy.buffers())} - {"cpu"})
     if devices:
@@ -288,10 +293,12 @@ def make_ray_collector(
         if explore_seeds is not None:
             # each actor's copy of each generator gets the worker's own stream (the collector keeps the policy
             # object as given: the paths are the same there)
-            ray.get([
-                worker.cascade_execute.remote(f"policy.{paths[0]}.generator.manual_seed", seed)
-                for worker, seed in zip(collector.remote_collectors, explore_seeds)
-            ])
+            ray.get(
+                [
+                    worker.cascade_execute.remote(f"policy.{paths[0]}.generator.manual_seed", seed)
+                    for worker, seed in zip(collector.remote_collectors, explore_seeds)
+                ]
+            )
         collector.update_policy_weights_()
     except BaseException:
         collector.shutdown()

@@ -13,7 +13,16 @@ from torchrl_demo.data.storage import PackedTensorStorage
 from torchrl_demo.data.transforms import NormalizerUpdate
 
 __all__ = [
-    "DemoMixReplayBuffer", "DemoSetError", "HERSampler", "HER_STRATEGIES", "IS_DEMO_KEY", "NormalizerUpdate",
-    "PackedTensorStorage", "episode_bounds",
-    "her_goal_offsets", "load_demo_set", "make_demo_buffer", "save_demo_set",
+    "DemoMixReplayBuffer",
+    "DemoSetError",
+    "HERSampler",
+    "HER_STRATEGIES",
+    "IS_DEMO_KEY",
+    "NormalizerUpdate",
+    "PackedTensorStorage",
+    "episode_bounds",
+    "her_goal_offsets",
+    "load_demo_set",
+    "make_demo_buffer",
+    "save_demo_set",
 ]

@@ -160,9 +160,7 @@ def _expected(with_sim_state: bool) -> dict[tuple, torch.dtype]:
     return {**REQUIRED_KEYS, **(SIM_STATE_KEYS if with_sim_state else {})}
 
 
-def _check_entries(
-    episodes: TensorDictBase, path: Path, expected_shapes: dict | None, with_sim_state: bool
-) -> dict[str, Any]:
+def _check_entries(episodes: TensorDictBase, path: Path, expected_shapes: dict | None, with_sim_state: bool) -> dict[str, Any]:
     """Checks keys, dtypes, shapes and finiteness; returns ``{key: {"shape", "dtype"}}``."""
     expected = _expected(with_sim_state)
     present = _leaf_keys(episodes)
@@ -174,7 +172,7 @@ def _check_entries(
         value = episodes.get(key)
         if value.dtype != dtype:
             raise DemoSetError(f"{path}: entry '{_name(key)}' has dtype {value.dtype}, expected {dtype}.")
-        shape = list(value.shape[episodes.ndim:])
+        shape = list(value.shape[episodes.ndim :])
         if expected_shapes is not None and shape != expected_shapes.get(_name(key), {}).get("shape"):
             raise DemoSetError(
                 f"{path}: entry '{_name(key)}' has per-step shape {shape}, expected "
@@ -279,8 +277,7 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
         installed = _versions().get(pkg)
         if installed is not None and installed != recorded:
             warnings.warn(
-                f"{meta_file}: recorded with {pkg} {recorded}, running {installed}; simulator states may "
-                "not replay exactly.",
+                f"{meta_file}: recorded with {pkg} {recorded}, running {installed}; simulator states may not replay exactly.",
                 stacklevel=2,
             )
     data_dir = path / "episodes"
@@ -309,9 +306,7 @@ def load_demo_set(path: str | Path, *, task: str | None = None, env=None) -> tup
         raise DemoSetError(f"{data_dir}: cannot be read ({type(err).__name__}: {err}); the files may be truncated.") from None
     expected = (metadata["num_episodes"], metadata["episode_length"])
     if tuple(episodes.batch_size) != expected:
-        raise DemoSetError(
-            f"{data_dir}: holds {tuple(episodes.batch_size)} [episodes, steps], metadata says {expected}."
-        )
+        raise DemoSetError(f"{data_dir}: holds {tuple(episodes.batch_size)} [episodes, steps], metadata says {expected}.")
     _check_entries(episodes, data_dir, expected_shapes=metadata["keys"], with_sim_state=bool(metadata["has_sim_state"]))
     if env is not None:
         check_demo_set_fits(path, metadata, env)

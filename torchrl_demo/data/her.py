@@ -233,7 +233,9 @@ class HERSampler(Sampler):
         self.relabelled_key = relabelled_key
         self._local = threading.local()
         self._index = _EpisodeIndex(
-            done_key=done_key, traj_key=traj_key, achieved_goal_key=achieved_goal_key,
+            done_key=done_key,
+            traj_key=traj_key,
+            achieved_goal_key=achieved_goal_key,
             next_achieved_goal_key=self.next_achieved_goal_key,
         )
 
@@ -372,9 +374,15 @@ class HERSampler(Sampler):
         tensors = torch.load(tensor_file, weights_only=True, map_location="cpu")  # moved to the storage's device
         pending = list(torch.split(tensors["pending"], meta["pending_sizes"])) if meta["pending_sizes"] else []
         self.load_state_dict(
-            {"strategy": meta["strategy"], "k": meta["k"], "to_end": tensors["to_end"],
-             "from_start": tensors["from_start"], "pending": pending,
-             "revision": meta.get("revision"), "len": meta.get("len", 0)}
+            {
+                "strategy": meta["strategy"],
+                "k": meta["k"],
+                "to_end": tensors["to_end"],
+                "from_start": tensors["from_start"],
+                "pending": pending,
+                "revision": meta.get("revision"),
+                "len": meta.get("len", 0),
+            }
         )
 
     def __getstate__(self):
@@ -401,8 +409,9 @@ class _EpisodeIndex:
     stored rows.
     """
 
-    def __init__(self, *, done_key: NestedKey, traj_key: NestedKey | None, achieved_goal_key: NestedKey,
-                 next_achieved_goal_key: NestedKey):
+    def __init__(
+        self, *, done_key: NestedKey, traj_key: NestedKey | None, achieved_goal_key: NestedKey, next_achieved_goal_key: NestedKey
+    ):
         self.done_key = done_key
         self.traj_key = traj_key
         self.achieved_goal_key = achieved_goal_key
@@ -570,8 +579,9 @@ class _EpisodeIndex:
         self.to_end[rows] = to_end
         self.from_start[rows] = from_start
 
-    def episode_layout(self, source: TensorDictBase, rows, n: int, at: Callable[[int], int], not_ended,
-                        label: str = "storage rows") -> tuple[torch.Tensor, torch.Tensor]:
+    def episode_layout(
+        self, source: TensorDictBase, rows, n: int, at: Callable[[int], int], not_ended, label: str = "storage rows"
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Checks ``n`` rows, consecutive in write order, and returns their episode bounds.
 
         The last row must end an episode; inside an episode (``done`` False on row ``i``) the trajectory
@@ -705,8 +715,7 @@ def _flat_rows(storage: Storage) -> TensorDictBase:
     inner = getattr(storage, "_storage", None)
     if not isinstance(inner, TensorDictBase):
         raise TypeError(
-            f"HERSampler needs a tensor storage (LazyTensorStorage, LazyMemmapStorage), got "
-            f"{type(storage).__name__}."
+            f"HERSampler needs a tensor storage (LazyTensorStorage, LazyMemmapStorage), got {type(storage).__name__}."
         )
     if inner.batch_dims != 1:
         raise ValueError(
@@ -727,10 +736,7 @@ def _read(source, key: NestedKey, index: torch.Tensor | slice) -> torch.Tensor:
     inner = source if isinstance(source, TensorDictBase) else getattr(source, "_storage", None)
     if isinstance(inner, TensorDictBase):
         return inner.get(key)[index]
-    raise TypeError(
-        f"HERSampler needs a tensor storage (LazyTensorStorage, LazyMemmapStorage), got "
-        f"{type(source).__name__}."
-    )
+    raise TypeError(f"HERSampler needs a tensor storage (LazyTensorStorage, LazyMemmapStorage), got {type(source).__name__}.")
 
 
 def _read_optional(source: TensorDictBase, key: NestedKey | None, index) -> torch.Tensor | None:

@@ -122,8 +122,13 @@ def import_minari(dataset_id: str, out_dir: str | Path, *, task: str | None = No
         data: dict[str, Any] = {k: f32(ep.observations[k][:-1]) for k in _OBS}
         data["action"] = f32(ep.actions)
         nxt: dict[str, Any] = {k: f32(ep.observations[k][1:]) for k in _OBS}
-        nxt.update(reward=f32(ep.rewards).reshape(T, 1), terminated=term, truncated=trunc, done=done,
-                   is_success=f32(infos["is_success"][1:]))
+        nxt.update(
+            reward=f32(ep.rewards).reshape(T, 1),
+            terminated=term,
+            truncated=trunc,
+            done=done,
+            is_success=f32(infos["is_success"][1:]),
+        )
         if all(k in infos for k in ("sim_state", "sim_goal")):
             data["is_success"] = f32(infos["is_success"][:-1])
             for key in ("sim_state", "sim_goal"):

@@ -55,8 +55,15 @@ class DemoMixReplayBuffer:
         torch.Size([40, 48])
     """
 
-    def __init__(self, agent: ReplayBuffer, demos: ReplayBuffer | None = None, *, batch_size: int | None = None,
-                 demo_batch_size: int = 0, keys: list | None = None):
+    def __init__(
+        self,
+        agent: ReplayBuffer,
+        demos: ReplayBuffer | None = None,
+        *,
+        batch_size: int | None = None,
+        demo_batch_size: int = 0,
+        keys: list | None = None,
+    ):
         batch_size = agent.batch_size if batch_size is None else batch_size
         if not (isinstance(batch_size, int) and batch_size >= 1):
             raise ValueError(f"DemoMixReplayBuffer: batch_size must be an int >= 1 (or the agent buffer's), got {batch_size!r}.")
@@ -113,5 +120,7 @@ class DemoMixReplayBuffer:
         return agent.reshape(-1) if num_batches is None else agent
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(agent_rows={len(self.agent)}, batch_size={self.batch_size}, "
-                f"demo_rows={0 if self.demos is None else len(self.demos)}, demo_batch_size={self.demo_batch_size})")
+        return (
+            f"{type(self).__name__}(agent_rows={len(self.agent)}, batch_size={self.batch_size}, "
+            f"demo_rows={0 if self.demos is None else len(self.demos)}, demo_batch_size={self.demo_batch_size})"
+        )

@@ -44,9 +44,7 @@ class PackedTensorStorage(LazyTensorStorage):
 
     def _init_standard(self, data) -> None:
         if not isinstance(data, TensorDictBase) or self.ndim != 1:
-            raise TypeError(
-                "PackedTensorStorage stores TensorDicts in a 1-dimensional storage; use LazyTensorStorage otherwise."
-            )
+            raise TypeError("PackedTensorStorage stores TensorDicts in a 1-dimensional storage; use LazyTensorStorage otherwise.")
         if self.device == "auto":
             self.device = data.device
         n = self.max_size
@@ -74,9 +72,7 @@ class PackedTensorStorage(LazyTensorStorage):
         n = len(self)
         if n:
             self._storage[:n].memmap(path / "rows", num_threads=0)
-        (path / "storage_metadata.json").write_text(
-            json.dumps({"len": n, "max_size": self.max_size, "format": "packed-rows-v1"})
-        )
+        (path / "storage_metadata.json").write_text(json.dumps({"len": n, "max_size": self.max_size, "format": "packed-rows-v1"}))
 
     def loads(self, path) -> None:
         """Restores what :meth:`dumps` wrote (into this storage's capacity, which must hold it)."""

@@ -51,8 +51,7 @@ class ReverseCurriculum:
         [0, 5]
     """
 
-    def __init__(self, lengths, num_demos: int | None = None, *, step_size: int = 10, window: int = 3,
-                 threshold: float = 0.6):
+    def __init__(self, lengths, num_demos: int | None = None, *, step_size: int = 10, window: int = 3, threshold: float = 0.6):
         if isinstance(lengths, (int, np.integer)):
             if num_demos is None or num_demos < 1:
                 raise ValueError(f"ReverseCurriculum: with an int lengths, give num_demos >= 1, got {num_demos!r}.")
@@ -127,9 +126,7 @@ class ReverseCurriculum:
 
     def load_state_dict(self, state: dict) -> None:
         params = [float(x) for x in state["params"]]
-        if not np.array_equal(state["lengths"].numpy(), self.lengths) or params != [
-            self.step_size, self.window, self.threshold
-        ]:
+        if not np.array_equal(state["lengths"].numpy(), self.lengths) or params != [self.step_size, self.window, self.threshold]:
             raise ValueError(
                 "ReverseCurriculum.load_state_dict: the saved schedule is of other demonstrations or settings "
                 f"(lengths, step_size, window, threshold {params}); expected {self.num_demos} demonstrations and "
@@ -148,12 +145,15 @@ class ReverseCurriculum:
 
     def __repr__(self) -> str:
         s = self.stats()
-        return (f"ReverseCurriculum(demos={self.num_demos}, step_size={self.step_size}, window={self.window}, "
-                f"threshold={self.threshold}, remaining={s['remaining']:.2f}, done={int(s['done'])})")
+        return (
+            f"ReverseCurriculum(demos={self.num_demos}, step_size={self.step_size}, window={self.window}, "
+            f"threshold={self.threshold}, remaining={s['remaining']:.2f}, done={int(s['done'])})"
+        )
 
 
-def curriculum_outcomes(batch: TensorDictBase, done_key=("next", "done"),
-                        success_key=("next", "is_success")) -> list[tuple[int, int, bool]]:
+def curriculum_outcomes(
+    batch: TensorDictBase, done_key=("next", "done"), success_key=("next", "is_success")
+) -> list[tuple[int, int, bool]]:
     """``[(demo, step, success), ...]`` of the episodes of a collector batch ``[num_envs, L]`` that
     started from a demonstration state (their first step holds :data:`DEMO_SOURCE_KEY`), ordered
     as the env finished them: by the time step of their last step, then by copy; success is

@@ -119,8 +119,16 @@ class DemoStateReset(Transform):
         tensor(True)
     """
 
-    def __init__(self, states: torch.Tensor, final_goals: torch.Tensor, *, p: float, task: str, seed: int = 0,
-                 curriculum: ReverseCurriculum | None = None):
+    def __init__(
+        self,
+        states: torch.Tensor,
+        final_goals: torch.Tensor,
+        *,
+        p: float,
+        task: str,
+        seed: int = 0,
+        curriculum: ReverseCurriculum | None = None,
+    ):
         super().__init__(in_keys=[], out_keys=[DEMO_START_KEY] + ([DEMO_SOURCE_KEY] if curriculum is not None else []))
         if not 0.0 <= float(p) <= 1.0:
             raise ValueError(f"DemoStateReset: p must be in [0, 1], got {p!r}.")
@@ -149,8 +157,16 @@ class DemoStateReset(Transform):
         self.last: list[tuple[int, int, int]] = []
 
     @classmethod
-    def from_demo_set(cls, path: str | Path, *, p: float, seed: int = 0, task: str | None = None,
-                      num_episodes: int | None = None, curriculum: dict | None = None) -> "DemoStateReset":
+    def from_demo_set(
+        cls,
+        path: str | Path,
+        *,
+        p: float,
+        seed: int = 0,
+        task: str | None = None,
+        num_episodes: int | None = None,
+        curriculum: dict | None = None,
+    ) -> "DemoStateReset":
         """The transform over the demo set at ``path`` (validated by
         :func:`~torchrl_demo.data.demos.load_demo_set`; it must hold simulator states). ``task``,
         if given, must be the set's task. ``num_episodes``: the set's first episodes only (None:
@@ -169,17 +185,18 @@ class DemoStateReset(Transform):
                 raise ValueError(f"DemoStateReset.from_demo_set: num_episodes must be >= 1, got {num_episodes}.")
             episodes = episodes[:num_episodes]
         states = torch.cat([episodes.get("sim_state"), episodes.get(("next", "sim_state"))[:, -1:]], 1)
-        schedule = None if curriculum is None else ReverseCurriculum(
-            states.shape[1], num_demos=states.shape[0], **curriculum)
-        return cls(states, episodes.get(("next", "achieved_goal"))[:, -1], p=p, task=metadata["task"], seed=seed,
-                   curriculum=schedule)
+        schedule = None if curriculum is None else ReverseCurriculum(states.shape[1], num_demos=states.shape[0], **curriculum)
+        return cls(
+            states, episodes.get(("next", "achieved_goal"))[:, -1], p=p, task=metadata["task"], seed=seed, curriculum=schedule
+        )
 
     def for_worker(self, worker: int) -> "DemoStateReset":
         """A copy with the same demonstrations and its own random stream (one per worker process);
         the curriculum is copied too (each copy then follows the episodes it runs)."""
         seed = int(np.random.SeedSequence(self.seed, spawn_key=(int(worker),)).generate_state(1, np.uint64)[0] >> 1)
-        return type(self)(self.states, self.final_goals, p=self.p, task=self.task, seed=seed,
-                          curriculum=copy.deepcopy(self.curriculum))
+        return type(self)(
+            self.states, self.final_goals, p=self.p, task=self.task, seed=seed, curriculum=copy.deepcopy(self.curriculum)
+        )
 
     def _restorable_env(self) -> RestorableEnv:
         parent = self.parent
@@ -281,6 +298,8 @@ class DemoStateReset(Transform):
         return self._marks(tensordict_reset, chosen, sources)
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(p={self.p}, task={self.task!r}, episodes={self.states.shape[0]}, "
-                f"steps={self.states.shape[1]}, seed={self.seed}"
-                + (f", curriculum={self.curriculum!r})" if self.curriculum is not None else ")"))
+        return (
+            f"{type(self).__name__}(p={self.p}, task={self.task!r}, episodes={self.states.shape[0]}, "
+            f"steps={self.states.shape[1]}, seed={self.seed}"
+            + (f", curriculum={self.curriculum!r})" if self.curriculum is not None else ")")
+        )

@@ -8,4 +8,12 @@ from torchrl_demo.modules.normalizer import RunningNormalizer
 
 __all__ = [
     "BlockAttentionNet",
-    "GoalActor", "GoalCritic", "GoalExploration", "QEnsemble", "NOISE_TYPES", "RunningNormalizer", "make_actor_critic", "mlp"]
+    "GoalActor",
+    "GoalCritic",
+    "GoalExploration",
+    "QEnsemble",
+    "NOISE_TYPES",
+    "RunningNormalizer",
+    "make_actor_critic",
+    "mlp",
+]

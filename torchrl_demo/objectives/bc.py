@@ -49,8 +49,11 @@ def q_filter(q_demo_action: torch.Tensor, q_policy_action: torch.Tensor, margin:
         )
     if margin < 0:
         raise ValueError(f"q_filter: margin must be >= 0, got {margin!r}.")
-    keep = q_demo_action.detach() + margin > q_policy_action.detach() if margin else (
-        q_demo_action.detach() > q_policy_action.detach())
+    keep = (
+        q_demo_action.detach() + margin > q_policy_action.detach()
+        if margin
+        else (q_demo_action.detach() > q_policy_action.detach())
+    )
     return keep.reshape(q_demo_action.shape[0], -1).any(-1)
 
 
@@ -304,7 +307,12 @@ class QFilteredBCLoss(LossModule):
                 q_demo = self._q(demo_rows)
                 q_pi = self._q(demo_rows.copy().set(k.action, pi.detach()))
         out = q_filtered_bc(
-            pi, demo_action, q_demo, q_pi, lambda_bc=self.lambda_bc, use_q_filter=self.use_q_filter,
+            pi,
+            demo_action,
+            q_demo,
+            q_pi,
+            lambda_bc=self.lambda_bc,
+            use_q_filter=self.use_q_filter,
             reduction=self.reduction,
         )
         out["demo_rows"] = demo.sum().to(pi.dtype)  # counted on the batch's device

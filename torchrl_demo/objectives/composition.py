@@ -183,7 +183,7 @@ def tie_target_buffers(loss: LossModule) -> LossModule:
         if not (name.startswith("target_") and name.endswith("_params")):
             continue
         # through _modules: getattr on a target warns until a target updater is attached
-        target, source = loss._modules[name], loss._modules[name[len("target_"):]]
+        target, source = loss._modules[name], loss._modules[name[len("target_") :]]
         for key, value in source.items(True, True):
             if not isinstance(value, torch.nn.Parameter):
                 target.set(key, value)
@@ -232,8 +232,11 @@ def torchrl_method_loss(
     ddpg = tie_target_buffers(DDPGLoss(policy, value, delay_actor=True, delay_value=True))
     ddpg.make_value_estimator(ClippedTD0Estimator, gamma=gamma, value_network=ddpg.actor_critic, target_range=target_range)
     loss = CombinedLoss(
-        [ddpg, ActionL2Loss(policy, low=action_low, high=action_high, weight=action_l2),
-         QFilteredBCLoss.from_loss_module(ddpg, **bc_kwargs)],
+        [
+            ddpg,
+            ActionL2Loss(policy, low=action_low, high=action_high, weight=action_l2),
+            QFilteredBCLoss.from_loss_module(ddpg, **bc_kwargs),
+        ],
         weights={"loss_actor": lambda_rl, "loss_action_l2": lambda_rl},
     )
     return loss, ddpg, SoftUpdate(ddpg, tau=tau)

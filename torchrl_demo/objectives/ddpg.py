@@ -175,8 +175,15 @@ class GoalDDPGLoss(LossModule):
     def in_keys(self) -> list:
         """Entries :meth:`forward` reads."""
         k = self.tensor_keys
-        keys = [k.observation, k.desired_goal, k.action, self._next(k.observation), self._next(k.desired_goal),
-                k.reward, k.terminated]
+        keys = [
+            k.observation,
+            k.desired_goal,
+            k.action,
+            self._next(k.observation),
+            self._next(k.desired_goal),
+            k.reward,
+            k.terminated,
+        ]
         return keys + ([k.is_demo] if self.uses_bc else [])
 
     def _next(self, key: NestedKey) -> tuple:
@@ -244,8 +251,13 @@ class GoalDDPGLoss(LossModule):
             td, k.is_demo, f"GoalDDPGLoss(lambda_bc={self.lambda_bc})", hint="pass lambda_bc=0 to train without demonstrations"
         )
         out = q_filtered_bc(
-            pi[demo], td.get(k.action)[demo], None if q is None else q[demo], None if q_pi is None else q_pi[demo],
-            lambda_bc=self.lambda_bc, use_q_filter=self.q_filter, reduction=self.bc_reduction,
+            pi[demo],
+            td.get(k.action)[demo],
+            None if q is None else q[demo],
+            None if q_pi is None else q_pi[demo],
+            lambda_bc=self.lambda_bc,
+            use_q_filter=self.q_filter,
+            reduction=self.bc_reduction,
             margin=self.q_filter_margin,
         )
         out["demo_rows"] = demo.sum().to(torch.float32)

@@ -71,8 +71,9 @@ def git_commit(path: str | Path | None = None) -> str:
     root = Path(path) if path is not None else Path(__file__).resolve().parents[2]
     try:
         sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True)
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, check=True
+        )
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
@@ -118,9 +119,17 @@ class LocalRun:
     @classmethod
     def create(cls, run_dir: str | Path, *, run_id: str, experiment: str, run_name: str | None, tracking_uri: str) -> LocalRun:
         meta = {
-            "run_id": run_id, "experiment": experiment, "run_name": run_name, "tracking_uri": tracking_uri,
-            "status": "RUNNING", "start_time": _now_ms(), "end_time": None,
-            "params": {}, "tags": {}, "artifacts": [], "mlflow_runs": {},
+            "run_id": run_id,
+            "experiment": experiment,
+            "run_name": run_name,
+            "tracking_uri": tracking_uri,
+            "status": "RUNNING",
+            "start_time": _now_ms(),
+            "end_time": None,
+            "params": {},
+            "tags": {},
+            "artifacts": [],
+            "mlflow_runs": {},
         }
         run = cls(run_dir, meta)
         run.dir.mkdir(parents=True, exist_ok=True)
@@ -153,8 +162,7 @@ class LocalRun:
                 rows.append(json.loads(line))
             except json.JSONDecodeError:
                 # a process killed mid-write leaves a partial last line: that row was never complete
-                warnings.warn(f"{self.metrics_path}:{n} is not a complete JSON row; it is ignored.", RuntimeWarning,
-                              stacklevel=3)
+                warnings.warn(f"{self.metrics_path}:{n} is not a complete JSON row; it is ignored.", RuntimeWarning, stacklevel=3)
         return rows
 
     def save(self) -> None:
@@ -181,9 +189,9 @@ class LocalRun:
             stored = str(path)
         entry = {"path": stored, "artifact_path": artifact_path, "uploaded": {}}
         dest = (artifact_path, path.name)
-        self.meta["artifacts"] = [
-            a for a in self.meta["artifacts"] if (a["artifact_path"], Path(a["path"]).name) != dest
-        ] + [entry]
+        self.meta["artifacts"] = [a for a in self.meta["artifacts"] if (a["artifact_path"], Path(a["path"]).name) != dest] + [
+            entry
+        ]
         self.save()
         return entry
 
@@ -241,9 +249,7 @@ class _Remote:
             return
         run = self.client.get_run(self.run_id)
         self.params = dict(run.data.params)
-        self.steps = {
-            key: {m.step for m in self.client.get_metric_history(self.run_id, key)} for key in run.data.metrics
-        }
+        self.steps = {key: {m.step for m in self.client.get_metric_history(self.run_id, key)} for key in run.data.metrics}
 
     # -- uploads, each idempotent
     def push_metrics(self, rows: Sequence[dict]) -> int:
@@ -258,7 +264,7 @@ class _Remote:
                     continue
                 pending.append(Metric(key, float(value), int(row.get("timestamp") or _now_ms()), row["step"]))
         for i in range(0, len(pending), _BATCH):
-            chunk = pending[i:i + _BATCH]
+            chunk = pending[i : i + _BATCH]
             self.client.log_batch(self.run_id, metrics=chunk, synchronous=True)
             for m in chunk:
                 self.steps.setdefault(m.key, set()).add(m.step)
@@ -271,8 +277,8 @@ class _Remote:
         self._load()
         missing = [Param(k, v) for k, v in params.items() if k not in self.params]
         for i in range(0, len(missing), 100):
-            self.client.log_batch(self.run_id, params=missing[i:i + 100], synchronous=True)
-            self.params.update({p.key: p.value for p in missing[i:i + 100]})
+            self.client.log_batch(self.run_id, params=missing[i : i + 100], synchronous=True)
+            self.params.update({p.key: p.value for p in missing[i : i + 100]})
         return len(missing)
 
     def push_tags(self, tags: Mapping[str, str]) -> int:
@@ -280,7 +286,7 @@ class _Remote:
 
         items = [RunTag(k, v) for k, v in tags.items()]
         for i in range(0, len(items), 100):
-            self.client.log_batch(self.run_id, tags=items[i:i + 100], synchronous=True)
+            self.client.log_batch(self.run_id, tags=items[i : i + 100], synchronous=True)
         return len(items)
 
     def push_artifact(self, local: LocalRun, entry: dict, uri: str) -> bool:
@@ -301,9 +307,19 @@ class _Remote:
 
         pending = [d for d in local.meta.get("datasets", []) if uri not in d.get("uploaded", [])]
         if pending:
-            inputs = [DatasetInput(Dataset(name=d["name"], digest=d["digest"], source_type="local", source=d["source"],
-                                           profile=json.dumps(d["profile"])),
-                                   tags=[InputTag("mlflow.data.context", d["context"])]) for d in pending]
+            inputs = [
+                DatasetInput(
+                    Dataset(
+                        name=d["name"],
+                        digest=d["digest"],
+                        source_type="local",
+                        source=d["source"],
+                        profile=json.dumps(d["profile"]),
+                    ),
+                    tags=[InputTag("mlflow.data.context", d["context"])],
+                )
+                for d in pending
+            ]
             self.client.log_inputs(self.run_id, datasets=inputs)
             for d in pending:
                 d.setdefault("uploaded", []).append(uri)
@@ -331,7 +347,9 @@ def _connect(client, local: LocalRun, uri: str) -> _Remote:
         remote = _Remote(client, found[0].info.run_id, fresh=False)
     else:
         run = client.create_run(
-            exp_id, start_time=local.meta["start_time"], run_name=local.meta["run_name"],
+            exp_id,
+            start_time=local.meta["start_time"],
+            run_name=local.meta["run_name"],
             tags={"local_run_id": local.meta["run_id"]},
         )
         remote = _Remote(client, run.info.run_id, fresh=True)
@@ -494,8 +512,13 @@ class MLflowLogger(Logger):
             if (run_dir / LocalRun.META).is_file():
                 self.local = LocalRun.open(run_dir)
             else:  # a run directory without tracking.json: one named by its MLflow run id
-                self.local = LocalRun.create(run_dir, run_id=self._resume_id, experiment=self.exp_name,
-                                             run_name=self.run_name, tracking_uri=self.tracking_uri)
+                self.local = LocalRun.create(
+                    run_dir,
+                    run_id=self._resume_id,
+                    experiment=self.exp_name,
+                    run_name=self.run_name,
+                    tracking_uri=self.tracking_uri,
+                )
                 self.local.meta["mlflow_runs"][self.tracking_uri] = self._resume_id
             self.local.meta.update(status="RUNNING", end_time=None)
             self.local.save()
@@ -511,8 +534,13 @@ class MLflowLogger(Logger):
                 except Exception as err:  # noqa: BLE001
                     self._failed(err, "starting the run")
             local_id = run_id or uuid.uuid4().hex
-            self.local = LocalRun.create(log_dir / local_id, run_id=local_id, experiment=self.exp_name,
-                                         run_name=self.run_name, tracking_uri=self.tracking_uri)
+            self.local = LocalRun.create(
+                log_dir / local_id,
+                run_id=local_id,
+                experiment=self.exp_name,
+                run_name=self.run_name,
+                tracking_uri=self.tracking_uri,
+            )
             if run_id is not None:
                 self.local.meta["mlflow_runs"][self.tracking_uri] = run_id
                 self._remote = _Remote(client, run_id, fresh=True)
@@ -541,8 +569,10 @@ class MLflowLogger(Logger):
         return {"run_id": self.run_id, "mlflow_run_id": self.mlflow_run_id}
 
     def __repr__(self) -> str:
-        return (f"MLflowLogger(exp_name={self.exp_name!r}, tracking_uri={self.tracking_uri!r}, run_dir={str(self.run_dir)!r}, "
-                f"online={self.online})")
+        return (
+            f"MLflowLogger(exp_name={self.exp_name!r}, tracking_uri={self.tracking_uri!r}, run_dir={str(self.run_dir)!r}, "
+            f"online={self.online})"
+        )
 
     # -- online / offline
     def _sync_hint(self, run_dir) -> str:
@@ -611,8 +641,12 @@ class MLflowLogger(Logger):
             if old is None:
                 by_step.setdefault(at, {})[key] = value
             elif not (old == value or (math.isnan(old) and math.isnan(value))):
-                warnings.warn(f"metric {key!r} at step {at} is already logged ({old}); the new value {value} is not "
-                              "logged (a step holds one value per key).", RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    f"metric {key!r} at step {at} is already logged ({old}); the new value {value} is not "
+                    "logged (a step holds one value per key).",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
         ts = _now_ms()
         rows = []
         for at, row in by_step.items():
@@ -659,13 +693,17 @@ class MLflowLogger(Logger):
         self.set_tags(tags)
         return n
 
-    def log_dataset(self, name: str, *, digest: str, source: str, profile: Mapping[str, Any],
-                    context: str = "training") -> None:
+    def log_dataset(self, name: str, *, digest: str, source: str, profile: Mapping[str, Any], context: str = "training") -> None:
         """Records an input dataset of the run (e.g. a demo set: its path, content digest and a profile of
         task, episodes, success rate), shown in MLflow's Datasets column; kept in ``tracking.json`` and
         uploaded with the rest when the store is reachable."""
-        entry = {"name": str(name), "digest": str(digest)[:36], "source": str(source), "profile": dict(profile),
-                 "context": context}
+        entry = {
+            "name": str(name),
+            "digest": str(digest)[:36],
+            "source": str(source),
+            "profile": dict(profile),
+            "context": context,
+        }
         self.local.meta.setdefault("datasets", []).append(entry)
         self.local.save()
         self._upload("logging a dataset", lambda r: r.push_datasets(self.local, self.tracking_uri))

@@ -121,7 +121,7 @@ def load_actor(path: str | Path, *, loss: GoalDDPGLoss) -> dict[str, Any]:
         The checkpoint's ``extra``.
     """
     state = read_checkpoint(path)
-    weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
+    weights = {k[len("actor.") :]: v for k, v in state["loss"].items() if k.startswith("actor.")}
     if not weights:
         raise ValueError(f"load_actor: {path} holds no actor weights (no 'actor.*' entries under 'loss').")
     try:
@@ -133,7 +133,11 @@ def load_actor(path: str | Path, *, loss: GoalDDPGLoss) -> dict[str, Any]:
 
 
 def save_training_state(
-    directory: str | Path, *, loss: GoalDDPGLoss, optim: DDPGOptimizers, buffer: ReplayBuffer | None,
+    directory: str | Path,
+    *,
+    loss: GoalDDPGLoss,
+    optim: DDPGOptimizers,
+    buffer: ReplayBuffer | None,
     extra: dict[str, Any],
 ) -> Path:
     """Everything needed to resume: checkpoint (networks, optimisers, ``extra``, torch RNG) and the
@@ -225,8 +229,9 @@ _DEFAULT_IN_KEYS = ["observation", "desired_goal"]
 _DEFAULT_OUT_KEYS = ["action"]
 
 
-def save_policy(path: str | Path, actor: GoalActor | TensorDictModule, *, in_keys: list | None = None,
-                out_keys: list | None = None) -> Path:
+def save_policy(
+    path: str | Path, actor: GoalActor | TensorDictModule, *, in_keys: list | None = None, out_keys: list | None = None
+) -> Path:
     """Writes ``actor`` with its observation / goal normalisers to a small file that
     :func:`load_policy` turns back into a policy: ``actor = load_policy(path)``.
 
@@ -275,8 +280,14 @@ def save_policy(path: str | Path, actor: GoalActor | TensorDictModule, *, in_key
         rebuilt.load_state_dict(weights)
     except RuntimeError as err:
         raise TypeError(f"save_policy: the actor's weights do not fit the actor its arguments rebuild: {err}") from None
-    state = {"format": _POLICY_FORMAT, "version": _POLICY_VERSION, "actor": spec, "in_keys": in_keys,
-             "out_keys": out_keys, "state_dict": weights}
+    state = {
+        "format": _POLICY_FORMAT,
+        "version": _POLICY_VERSION,
+        "actor": spec,
+        "in_keys": in_keys,
+        "out_keys": out_keys,
+        "state_dict": weights,
+    }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -331,9 +342,7 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> TensorD
         spec, weights = _spec_from_checkpoint(path, state)
         in_keys, out_keys = list(_DEFAULT_IN_KEYS), list(_DEFAULT_OUT_KEYS)
     else:
-        raise ValueError(
-            f"load_policy: {path} is neither a policy file written by save_policy nor a torchrl-demo checkpoint."
-        )
+        raise ValueError(f"load_policy: {path} is neither a policy file written by save_policy nor a torchrl-demo checkpoint.")
     try:
         actor = _build_actor(spec)
         actor.load_state_dict(weights)
@@ -353,7 +362,8 @@ def _mlp_spec(net: nn.Module) -> dict[str, Any]:
     if not linears:
         raise TypeError(f"save_policy: the actor's network is not an MLP of Linear layers:\n{net}")
     return {
-        "in_dim": linears[0].in_features, "out_dim": linears[-1].out_features,
+        "in_dim": linears[0].in_features,
+        "out_dim": linears[-1].out_features,
         "hidden": [m.out_features for m in linears[:-1]],
         "layer_norm": any(isinstance(m, nn.LayerNorm) for m in net.children()),
     }
@@ -362,14 +372,23 @@ def _mlp_spec(net: nn.Module) -> dict[str, Any]:
 def _actor_spec(actor: GoalActor) -> dict[str, Any]:
     center, half = actor.scale.center.detach().cpu(), actor.scale.half_range.detach().cpu()
     if type(actor.net) is BlockAttentionNet:
-        net = {"kind": "attention", "n_blocks": actor.net.n_blocks,
-               "action_dim": _mlp_spec(actor.net.policy)["out_dim"],
-               "query_hidden": _mlp_spec(actor.net.query)["hidden"], "hidden": _mlp_spec(actor.net.policy)["hidden"]}
+        net = {
+            "kind": "attention",
+            "n_blocks": actor.net.n_blocks,
+            "action_dim": _mlp_spec(actor.net.policy)["out_dim"],
+            "query_hidden": _mlp_spec(actor.net.query)["hidden"],
+            "hidden": _mlp_spec(actor.net.policy)["hidden"],
+        }
     else:
         net = {"kind": "mlp", **_mlp_spec(actor.net)}
     # the bounds only size the action scale; its exact buffers come with the state_dict
-    return {"net": net, "obs_norm": _norm_spec(actor.obs_norm), "goal_norm": _norm_spec(actor.goal_norm),
-            "action_low": (center - half).tolist(), "action_high": (center + half).tolist()}
+    return {
+        "net": net,
+        "obs_norm": _norm_spec(actor.obs_norm),
+        "goal_norm": _norm_spec(actor.goal_norm),
+        "action_low": (center - half).tolist(),
+        "action_high": (center + half).tolist(),
+    }
 
 
 def _build_actor(spec: dict[str, Any]) -> GoalActor:
@@ -378,8 +397,9 @@ def _build_actor(spec: dict[str, Any]) -> GoalActor:
     if kind == "mlp":
         net = mlp(net_spec["in_dim"], net_spec["out_dim"], net_spec["hidden"], layer_norm=net_spec["layer_norm"])
     elif kind == "attention":
-        net = BlockAttentionNet(net_spec["n_blocks"], net_spec["action_dim"], query_hidden=net_spec["query_hidden"],
-                                hidden=net_spec["hidden"])
+        net = BlockAttentionNet(
+            net_spec["n_blocks"], net_spec["action_dim"], query_hidden=net_spec["query_hidden"], hidden=net_spec["hidden"]
+        )
     else:
         raise ValueError(f"unknown actor network {kind!r}; expected 'mlp' or 'attention'.")
     scale = _ActionScale(torch.tensor(spec["action_low"]), torch.tensor(spec["action_high"]))
@@ -391,7 +411,7 @@ def _linear_widths(weights: dict[str, torch.Tensor], prefix: str) -> list[tuple[
     (LayerNorm weights are 1-d)."""
     layers = []
     for key, value in weights.items():
-        rest = key[len(prefix):]
+        rest = key[len(prefix) :]
         if key.startswith(prefix) and rest.endswith(".weight") and rest[: -len(".weight")].isdigit() and value.ndim == 2:
             layers.append((int(rest[: -len(".weight")]), tuple(value.shape)))
     return [shape for _, shape in sorted(layers)]
@@ -400,7 +420,7 @@ def _linear_widths(weights: dict[str, torch.Tensor], prefix: str) -> list[tuple[
 def _spec_from_checkpoint(path: Path, state: dict[str, Any]) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """The actor of a recipe checkpoint: its constructor arguments, read from the weights' shapes and the
     run's config, and its weights."""
-    weights = {k[len("actor."):]: v for k, v in state["loss"].items() if k.startswith("actor.")}
+    weights = {k[len("actor.") :]: v for k, v in state["loss"].items() if k.startswith("actor.")}
     if not weights:
         raise ValueError(f"load_policy: {path} holds no actor weights (no 'actor.*' entries under 'loss').")
     config = state["extra"].get("config") if isinstance(state["extra"], dict) else None
@@ -418,16 +438,30 @@ def _spec_from_checkpoint(path: Path, state: dict[str, Any]) -> tuple[dict[str, 
     norm = lambda size: {"size": size, "eps": float(config["agent.norm_eps"]), "clip": float(config["agent.norm_clip"])}  # noqa: E731
     query, policy = _linear_widths(weights, "net.query."), _linear_widths(weights, "net.policy.")
     if query and policy:
-        net = {"kind": "attention", "n_blocks": (obs_dim - STACK_GRIPPER_DIM) // STACK_BLOCK_DIM,
-               "action_dim": policy[-1][0], "query_hidden": [out for out, _ in query[:-1]],
-               "hidden": [out for out, _ in policy[:-1]]}
+        net = {
+            "kind": "attention",
+            "n_blocks": (obs_dim - STACK_GRIPPER_DIM) // STACK_BLOCK_DIM,
+            "action_dim": policy[-1][0],
+            "query_hidden": [out for out, _ in query[:-1]],
+            "hidden": [out for out, _ in policy[:-1]],
+        }
     else:
         layers = _linear_widths(weights, "net.")
         if not layers:
             raise ValueError(f"load_policy: the actor in {path} has neither an MLP nor an attention network.")
         layer_norm = any(k.startswith("net.") and v.ndim == 1 and k.endswith(".weight") for k, v in weights.items())
-        net = {"kind": "mlp", "in_dim": layers[0][1], "out_dim": layers[-1][0],
-               "hidden": [out for out, _ in layers[:-1]], "layer_norm": layer_norm}
-    spec = {"net": net, "obs_norm": norm(obs_dim), "goal_norm": norm(goal_dim),
-            "action_low": (center - half).tolist(), "action_high": (center + half).tolist()}
+        net = {
+            "kind": "mlp",
+            "in_dim": layers[0][1],
+            "out_dim": layers[-1][0],
+            "hidden": [out for out, _ in layers[:-1]],
+            "layer_norm": layer_norm,
+        }
+    spec = {
+        "net": net,
+        "obs_norm": norm(obs_dim),
+        "goal_norm": norm(goal_dim),
+        "action_low": (center - half).tolist(),
+        "action_high": (center + half).tolist(),
+    }
     return spec, weights

@@ -14,9 +14,7 @@ __all__ = ["evaluate", "on_env_device", "render_episode", "save_gif"]
 
 
 @torch.no_grad()
-def evaluate(
-    env: EnvBase, policy, num_episodes: int, max_steps: int, reward_fn=None
-) -> dict[str, float | int | list[float]]:
+def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int, reward_fn=None) -> dict[str, float | int | list[float]]:
     """Deterministic episodes on ``env`` (batched: ``env.batch_size`` copies per round).
 
     Success is ``is_success`` at the final step, as baselines' ``test/success_rate``;

@@ -54,8 +54,15 @@ class DDPGOptimizers:
     critic: torch.optim.Optimizer
 
     @classmethod
-    def adam(cls, loss: GoalDDPGLoss, *, actor_lr: float, critic_lr: float, weight_decay: float = 0.0,
-             critic_weight_decay: float | None = None):
+    def adam(
+        cls,
+        loss: GoalDDPGLoss,
+        *,
+        actor_lr: float,
+        critic_lr: float,
+        weight_decay: float = 0.0,
+        critic_weight_decay: float | None = None,
+    ):
         """Adam on the online networks' weights only (targets and normalisers are not trained);
         ``critic_weight_decay`` None: ``weight_decay`` on both networks."""
         critic_wd = weight_decay if critic_weight_decay is None else critic_weight_decay
@@ -226,9 +233,7 @@ def update(
     return {key: float(value) / max(num_updates, 1) for key, value in totals.items()}
 
 
-def sample_batches(
-    buffer: ReplayBuffer | DemoMixReplayBuffer, num_batches: int, *, keys: list | None = None
-) -> TensorDictBase:
+def sample_batches(buffer: ReplayBuffer | DemoMixReplayBuffer, num_batches: int, *, keys: list | None = None) -> TensorDictBase:
     """``num_batches`` training batches ``[num_batches, rows]`` drawn in one call per buffer: of a
     :class:`~torchrl_demo.data.DemoMixReplayBuffer`, its agent rows then its demo rows per batch; of
     a plain replay buffer, its own ``batch_size`` rows. ``keys``: the entries to keep (None: the mix's
