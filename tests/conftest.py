@@ -1,6 +1,25 @@
 import os
+from pathlib import Path
 
 import pytest
+
+# The library's own tests of these folders turn warnings into errors, as TorchRL's own suites do, but for
+# dependency notices: their deprecation warnings, TorchRL's about losses whose target networks a test updates
+# by hand, Minari's about the metadata (author, code link) a test dataset leaves out.
+STRICT = tuple(Path(__file__).parent / name for name in ("data", "objectives"))
+STRICT_FILTERS = (
+    "error",
+    "ignore::DeprecationWarning",
+    "ignore:No target network updater has been associated:UserWarning",
+    "ignore::UserWarning:minari.*",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if any(folder in Path(str(item.fspath)).parents for folder in STRICT):
+            for rule in STRICT_FILTERS:  # the last mark wins
+                item.add_marker(pytest.mark.filterwarnings(rule))
 
 
 @pytest.fixture(autouse=True)
