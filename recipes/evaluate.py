@@ -14,6 +14,16 @@ episode length are read from the checkpoint's config. ``--parallel`` steps the c
 processes. This command only reads checkpoints (written atomically by the recipe), so it can run in a
 separate process while the run is still training.
 
+``--demo-states`` asks the critic about the demonstrations the way the Q-filter does, where it matters:
+from the run's demo set (its config's ``demo.path``), the demonstrations that succeeded; from their
+states at ``--demo-fractions`` of the episode (default 0, 1/4, 1/2, 3/4), the policy plays out the rest of
+the episode (``evaluate_from_states``), and the critic compares ``Q(s, a_demo)`` with ``Q(s, pi(s))`` there
+(the minimum over twin critics, as the filter). A fair critic rates the demonstrated action higher
+(gap > 0, the filter accepts it) on the states where the demonstration went on to succeed and the policy
+does not. It prints one line per fraction and, with ``--log-to-run``, logs
+``reeval/<name>/demo_states/{policy_success,gap_policy_fails,accept_policy_fails,gap_policy_succeeds}``
+over all the fractions.
+
 With ``--log-to-run``, each result is logged to the checkpoint's MLflow run (the run id is the
 checkpoint's directory name) as ``reeval/<final|best>/success_rate``, ``.../episodes`` (stacking tasks also
 ``.../blocks_at_goal``, the mean number of blocks at their goals at the final step) (``reselect/...``
@@ -29,14 +39,16 @@ import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
+import torch
 import tyro
 
 from recipes.build import flush_denormals, make_networks
 from recipes.stats import wilson_interval
+from torchrl_demo.data import load_demo_set
 from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
 from torchrl_demo.objectives import GoalDDPGLoss
 from torchrl_demo.record import DEFAULT_TRACKING_URI, mlflow_run_id
-from torchrl_demo.trainers import EVAL_TASKS, SELECTION_TASKS, evaluate, read_checkpoint
+from torchrl_demo.trainers import EVAL_TASKS, SELECTION_TASKS, evaluate, evaluate_from_states, read_checkpoint
 
 TASK_SETS = {"eval": EVAL_TASKS, "select": SELECTION_TASKS}
 PREFIXES = {"eval": "reeval", "select": "reselect"}
@@ -44,16 +56,8 @@ PREFIXES = {"eval": "reeval", "select": "reselect"}
 NAMES = {"checkpoint": "final", "best": "best"}
 
 
-def evaluate_checkpoint(
-    path: str | Path, episodes: int, *, tasks: str = "eval", num_envs: int = 10, parallel: bool = False
-) -> dict:
-    """``{"success_rate", "return", "episodes", "interval", "tasks", "task", "epoch", "env_steps",
-    "updates"}`` of the policy in ``path`` on the fixed task set ``tasks`` (``"eval"`` or ``"select"``)."""
-    path = Path(path)
-    if tasks not in TASK_SETS:
-        raise ValueError(f"evaluate: tasks must be one of {sorted(TASK_SETS)}, got {tasks!r}.")
-    if episodes < 1 or num_envs < 1:
-        raise ValueError(f"evaluate: episodes and num_envs must be >= 1, got {episodes}, {num_envs}.")
+def _load(path: Path, num_envs: int, parallel: bool, seeds) -> tuple:
+    """``(config, extra, env, policy, loss)`` of the checkpoint at ``path``, its env built with ``seeds``."""
     if not path.exists():
         raise FileNotFoundError(f"evaluate: no checkpoint at {path}.")
     state = read_checkpoint(path)
@@ -62,8 +66,7 @@ def evaluate_checkpoint(
     if not isinstance(config, dict) or "env.task" not in config:
         raise ValueError(f"evaluate: {path} has no recipe config in 'extra' (was it written by recipes.train?).")
     task = config["env.task"]
-    seeds = TASK_SETS[tasks].env_seeds("eval_env", num_envs)
-    env = make_fetch_env(task, num_envs=num_envs, parallel=parallel, seed=seeds)
+    env = make_fetch_env(task, num_envs=num_envs, parallel=parallel, seed=seeds(num_envs))
     try:
         policy, actor, critic = make_networks(
             env,
@@ -75,19 +78,20 @@ def evaluate_checkpoint(
             critics=config.get("agent.critics", 1),
             critic_layer_norm=config.get("agent.critic_layer_norm", False),
         )
+        loss = GoalDDPGLoss(actor, critic)
         try:
-            GoalDDPGLoss(actor, critic).load_state_dict(state["loss"])
+            loss.load_state_dict(state["loss"])
         except RuntimeError as err:
             raise ValueError(f"evaluate: {path} does not match the networks its config describes: {err}") from None
-        result = evaluate(env, policy, episodes, config["env.max_episode_steps"], reward_fn=fetch_reward_fn(task))
-    finally:
+    except BaseException:
         env.close()
-    successes = round(result["success_rate"] * result["episodes"])
+        raise
+    return config, extra, env, policy, loss
+
+
+def _describe(config: dict, extra: dict) -> dict:
     return {
-        **result,
-        "interval": wilson_interval(successes, result["episodes"]),
-        "tasks": tasks,
-        "task": task,
+        "task": config["env.task"],
         "epoch": extra.get("epoch"),
         "env_steps": extra.get("env_steps"),
         "updates": extra.get("updates"),
@@ -95,10 +99,90 @@ def evaluate_checkpoint(
     }
 
 
+def evaluate_checkpoint(
+    path: str | Path, episodes: int, *, tasks: str = "eval", num_envs: int = 10, parallel: bool = False
+) -> dict:
+    """``{"success_rate", "return", "episodes", "interval", "tasks", "task", "epoch", "env_steps",
+    "updates"}`` of the policy in ``path`` on the fixed task set ``tasks`` (``"eval"`` or ``"select"``)."""
+    if tasks not in TASK_SETS:
+        raise ValueError(f"evaluate: tasks must be one of {sorted(TASK_SETS)}, got {tasks!r}.")
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"evaluate: episodes and num_envs must be >= 1, got {episodes}, {num_envs}.")
+    config, extra, env, policy, _ = _load(Path(path), num_envs, parallel, lambda n: TASK_SETS[tasks].env_seeds("eval_env", n))
+    try:
+        task = config["env.task"]
+        result = evaluate(env, policy, episodes, config["env.max_episode_steps"], reward_fn=fetch_reward_fn(task))
+    finally:
+        env.close()
+    successes = round(result["success_rate"] * result["episodes"])
+    return {**result, "interval": wilson_interval(successes, result["episodes"]), "tasks": tasks, **_describe(config, extra)}
+
+
+def demo_state_check(path: str | Path, fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75), *, num_envs: int = 10) -> dict:
+    """The critic and the policy on the states of the run's successful demonstrations (``--demo-states``).
+
+    Returns ``{"rows": [{"fraction", "step", "starts", "policy_success", "gap", "gap_policy_fails",
+    "accept_policy_fails", "gap_policy_succeeds"}, ...], "all": {...the same over every fraction},
+    "tasks": "demo_states", ...}``; a ``gap_*`` / ``accept_*`` entry is None where no start falls in its group.
+    """
+    if not fractions or any(not 0.0 <= f < 1.0 for f in fractions):
+        raise ValueError(f"evaluate --demo-fractions: each must be in [0, 1), got {list(fractions)}.")
+    path = Path(path)
+    config, extra, env, policy, loss = _load(path, num_envs, False, lambda n: EVAL_TASKS.env_seeds("eval_env", n))
+    try:
+        demo_path = config.get("demo.path")
+        if not demo_path:
+            raise ValueError(f"evaluate --demo-states: {path}'s run has no demo set (its config's demo.path is None).")
+        episodes, metadata = load_demo_set(demo_path, task=config["env.task"])
+        if not metadata["has_sim_state"]:
+            raise ValueError(f"evaluate --demo-states: {Path(demo_path) / 'metadata.json'}: the set has no simulator states.")
+        episodes = episodes[episodes.get(("next", "is_success"))[:, -1].reshape(-1) > 0.5]
+        if episodes.shape[0] == 0:
+            raise ValueError(f"evaluate --demo-states: no demonstration in {demo_path} succeeded.")
+        T = config["env.max_episode_steps"]
+        margin = float(config.get("agent.q_filter_margin", 0.0))
+        rows, gaps, wins = [], [], []
+        for fraction in fractions:
+            t = min(int(fraction * episodes.shape[1]), episodes.shape[1] - 1)
+            at = episodes[:, t]
+            with torch.no_grad():
+                obs, goal = at.get("observation").float(), at.get("desired_goal").float()
+                q_demo = loss.critic(obs, goal, at.get("action").float()).amin(-1)
+                q_pi = loss.critic(obs, goal, loss.actor(obs, goal)).amin(-1)
+            gap = q_demo - q_pi
+            won = evaluate_from_states(env, policy, at.get("sim_state"), at.get("desired_goal"), T - t)
+            rows.append({"fraction": fraction, "step": t, **_gap_summary(gap, won, margin)})
+            gaps.append(gap)
+            wins.append(won)
+    finally:
+        env.close()
+    every = {"fraction": None, "step": None, **_gap_summary(torch.cat(gaps), torch.cat(wins), margin)}
+    return {"rows": rows, "all": every, "tasks": "demo_states", "demo_path": demo_path, **_describe(config, extra)}
+
+
+def _gap_summary(gap: torch.Tensor, won: torch.Tensor, margin: float) -> dict:
+    def mean(x):
+        return float(x.float().mean()) if x.numel() else None
+
+    return {
+        "starts": int(gap.numel()),
+        "policy_success": mean(won),
+        "gap": mean(gap),
+        "gap_policy_fails": mean(gap[~won]),
+        "accept_policy_fails": mean(gap[~won] > margin),
+        "gap_policy_succeeds": mean(gap[won]),
+    }
+
+
 def log_result(client, run_id: str, name: str, result: dict) -> None:
     """Logs ``result`` to ``run_id`` under ``<reeval|reselect>/<name>/`` at the checkpoint's step."""
-    prefix = f"{PREFIXES[result['tasks']]}/{name}"
     step = (result["updates"] if result["offline"] else result["env_steps"]) or 0
+    if result["tasks"] == "demo_states":  # demo_state_check's result
+        for key in ("policy_success", "gap_policy_fails", "accept_policy_fails", "gap_policy_succeeds"):
+            if result["all"][key] is not None:
+                client.log_metric(run_id, f"reeval/{name}/demo_states/{key}", result["all"][key], step=int(step))
+        return
+    prefix = f"{PREFIXES[result['tasks']]}/{name}"
     for key in ("success_rate", "episodes", "blocks_at_goal"):
         if key in result:  # blocks_at_goal: stacking tasks only
             client.log_metric(run_id, f"{prefix}/{key}", float(result[key]), step=int(step))
@@ -156,6 +240,11 @@ class Args:
     """step the copies in worker processes"""
     log_to_run: bool = False
     """log each result to its checkpoint's MLflow run"""
+    demo_states: bool = False
+    """also compare the critic's Q(s, a_demo) with Q(s, pi(s)) on the states of the run's successful
+    demonstrations, against whether the policy succeeds from there"""
+    demo_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75)
+    """--demo-states: the points of each demonstration (fractions of its length, in [0, 1)) to start from"""
     tracking_uri: Annotated[str | None, tyro.conf.arg(metavar="STR", help_behavior_hint=f"(default: {TRACKING_URI_HINT})")] = None
     """MLflow tracking URI (--log-to-run)"""
 
@@ -194,7 +283,27 @@ def main(argv: list[str] | None = None) -> list[dict]:
             stem = path.resolve().stem
             log_result(client, _run_id(path.resolve().parent, args.tracking_uri), NAMES.get(stem, stem), out)
         results.append({**out, "path": str(path)})
+        if args.demo_states:
+            check = demo_state_check(path, args.demo_fractions, num_envs=args.num_envs)
+            for row in check["rows"] + [check["all"]]:
+                where = "all" if row["fraction"] is None else f"from step {row['step']}"
+                print(f"{path}: demo states {where}: {_format(row)}")
+            if client is not None:
+                stem = path.resolve().stem
+                log_result(client, _run_id(path.resolve().parent, args.tracking_uri), NAMES.get(stem, stem), check)
+            results.append({**check, "path": str(path)})
     return results
+
+
+def _format(row: dict) -> str:
+    def num(x, fmt="+.3f"):
+        return "n/a" if x is None else format(x, fmt)
+
+    return (
+        f"{row['starts']} starts, policy succeeds {num(row['policy_success'], '.3f')}; Q(demo) - Q(pi) {num(row['gap'])}, "
+        f"where the policy fails {num(row['gap_policy_fails'])} (filter accepts {num(row['accept_policy_fails'], '.2f')}), "
+        f"where it succeeds {num(row['gap_policy_succeeds'])}"
+    )
 
 
 if __name__ == "__main__":

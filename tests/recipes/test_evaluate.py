@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from recipes.build import build
-from recipes.evaluate import evaluate_checkpoint
+from recipes.evaluate import demo_state_check, evaluate_checkpoint
 from recipes.evaluate import main as evaluate_main
-from recipes.presets import her
+from recipes.presets import her, ours
 from recipes.report import main as report_main
 from recipes.train import _extra
+from torchrl_demo.data.demos import load_demo_set, save_demo_set
 from torchrl_demo.trainers import save_checkpoint
 
 pytestmark = pytest.mark.mujoco
@@ -104,3 +105,47 @@ def test_fixed_task_sets_are_paired_and_disjoint(tmp_path):
         evaluate_main(["--run", "nope", "--out-dir", str(tmp_path / "runs")])
     with pytest.raises(FileNotFoundError, match="evaluate: no checkpoint at"):
         evaluate_main([str(tmp_path / "nope.pt")])
+
+
+def test_demo_states_replay_the_successful_demonstrations_and_compare_the_critic(tmp_path):
+    from demos.collect import collect
+    from demos.scripted import DEFAULT_QUALITY
+
+    demos, _, _ = collect("FetchReach-v4", 4, quality=DEFAULT_QUALITY["FetchReach-v4"], seed=0, progress=False)
+    save_demo_set(tmp_path / "demos", demos, task="FetchReach-v4", generator={"name": "test"}, seed=0)
+    episodes, _ = load_demo_set(tmp_path / "demos")
+    succeeded = int((episodes.get(("next", "is_success"))[:, -1] > 0.5).sum())
+    assert succeeded >= 1
+    cfg = ours("FetchReach-v4")
+    cfg.demo = dataclasses.replace(cfg.demo, path=str(tmp_path / "demos"))
+    cfg.train = dataclasses.replace(cfg.train, buffer_size=1000, threads=1)
+    cfg.log = dataclasses.replace(cfg.log, out_dir=str(tmp_path), progress=False)
+    c = build(cfg)
+    c.collector.shutdown()
+    c.eval_env.close()
+    with torch.no_grad():  # an actor that never moves, a critic that rates every action 1.0
+        for last in (c.loss.actor.net[-1], c.loss.critic.net[-1]):
+            last.weight.zero_(), last.bias.zero_()
+        c.loss.critic.net[-1].bias.fill_(1.0)
+    path = tmp_path / "run" / "checkpoint.pt"
+    save_checkpoint(path, loss=c.loss, optim=c.optim, extra=_extra(cfg, 0, 1234, 40, 0.0))
+
+    out = demo_state_check(path, (0.0, 0.9), num_envs=3)
+    start, late = out["rows"]
+    # only the successful demonstrations, from their own states: at 90 % of the episode the scripted
+    # demonstrator is at its goal, so standing still succeeds there; from the start it does not
+    assert start["starts"] == late["starts"] == succeeded and out["all"]["starts"] == 2 * succeeded
+    assert late["step"] == 45 and late["policy_success"] == 1.0
+    assert start["policy_success"] < 1.0
+    # a critic that cannot tell the actions apart: no gap, and the strict filter accepts none of them
+    assert start["gap"] == 0.0 and start["accept_policy_fails"] == 0.0 and late["gap_policy_fails"] is None
+
+    no_demos = her("FetchReach-v4")
+    no_demos.train = cfg.train
+    no_demos.log = cfg.log
+    h = build(no_demos)
+    h.collector.shutdown()
+    h.eval_env.close()
+    save_checkpoint(tmp_path / "her" / "checkpoint.pt", loss=h.loss, optim=h.optim, extra=_extra(no_demos, 0, 10, 1, 0.0))
+    with pytest.raises(ValueError, match="demo.path"):
+        demo_state_check(tmp_path / "her" / "checkpoint.pt")

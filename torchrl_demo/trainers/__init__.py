@@ -19,7 +19,7 @@ from torchrl_demo.trainers.checkpoint import (
     save_policy,
     save_training_state,
 )
-from torchrl_demo.trainers.evaluation import evaluate, render_episode, save_gif
+from torchrl_demo.trainers.evaluation import evaluate, evaluate_from_states, render_episode, save_gif
 from torchrl_demo.trainers.learning import (
     DDPGOptimizers,
     final_step_success,
@@ -37,6 +37,7 @@ __all__ = [
     "SeedTree",
     "DDPGOptimizers",
     "evaluate",
+    "evaluate_from_states",
     "final_step_success",
     "find_training_state",
     "load_actor",

@@ -10,7 +10,9 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-__all__ = ["evaluate", "on_env_device", "render_episode", "save_gif"]
+from torchrl_demo.envs.demo_reset import RestorableEnv
+
+__all__ = ["evaluate", "evaluate_from_states", "on_env_device", "render_episode", "save_gif"]
 
 
 @torch.no_grad()
@@ -65,6 +67,56 @@ def evaluate(env: EnvBase, policy, num_episodes: int, max_steps: int, reward_fn=
     if within is not None:
         out["blocks_at_goal"] = float(torch.cat(placed)[:num_episodes].mean())
     return out
+
+
+@torch.no_grad()
+def evaluate_from_states(env: EnvBase, policy, states, goals, steps: int) -> torch.Tensor:
+    """Whether ``policy`` succeeds from each of the given recorded states: one deterministic episode of
+    ``steps`` steps per state, success being ``is_success`` at its last step (as :func:`evaluate`).
+
+    The env is a batched :class:`~torchrl_demo.envs.RestorableEnv` (batch size ``[n]``): each round resets
+    the ``n`` copies and restores them to the next ``n`` states (the last round repeats its last state to
+    fill the copies and drops those outcomes). Used to ask how often a policy finishes a task from where
+    a demonstration was (``python -m recipes.evaluate --demo-states``).
+
+    Args:
+        env: the env, of the task the states were recorded on.
+        policy: the deterministic policy (moved to the env's device by :func:`on_env_device`).
+        states: ``[K, state_size]`` float64 simulator states (a demo set's ``sim_state`` rows).
+        goals: ``[K, goal_dim]``, the desired goal of each episode.
+        steps: steps per episode (>= 1).
+
+    Returns:
+        A bool tensor ``[K]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_demo.testing import PointGoalDemonstrator, PointGoalEnv
+        >>> from torchrl_demo.trainers import evaluate_from_states
+        >>> goals = torch.zeros(3, 2)
+        >>> states = torch.tensor([[0.0, 0.05], [0.5, 0.0], [0.9, 0.9]], dtype=torch.float64)
+        >>> evaluate_from_states(PointGoalEnv(num_envs=2), PointGoalDemonstrator(0.2), states, goals, steps=1).tolist()
+        [True, False, False]
+    """
+    if not isinstance(env, RestorableEnv) or not env.batch_size:
+        raise TypeError(f"evaluate_from_states: needs a batched RestorableEnv (e.g. FetchEnv), got {type(env).__name__}.")
+    if steps < 1:
+        raise ValueError(f"evaluate_from_states: steps must be >= 1, got {steps!r}.")
+    if len(states) != len(goals):
+        raise ValueError(f"evaluate_from_states: {len(states)} states but {len(goals)} goals.")
+    policy = on_env_device(policy, env)
+    n = int(env.batch_size.numel())
+    outcomes = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for start in range(0, len(states), n):
+            rows = list(range(start, min(start + n, len(states))))
+            filled = rows + [rows[-1]] * (n - len(rows))
+            td = env.reset()
+            env.restore_copies(range(n), [states[i] for i in filled], [goals[i] for i in filled])
+            td.update(env.current_observation())
+            out = env.rollout(steps, policy, auto_reset=False, tensordict=td, break_when_any_done=False)
+            outcomes.append(out.get(("next", "is_success"))[..., -1].reshape(-1)[: len(rows)].bool())
+    return torch.cat(outcomes) if outcomes else torch.zeros(0, dtype=torch.bool)
 
 
 def on_env_device(policy, env: EnvBase):
