@@ -62,11 +62,18 @@ def _rates(procs: list[subprocess.Popen]) -> list[float]:
     return rates
 
 
+def _cpuinfo() -> list[str]:
+    try:
+        return Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:  # not Linux
+        return []
+
+
 def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(Args, args=argv)
     if args.epochs < 1 or args.runs < 2:
         raise SystemExit("bench/campaign_throughput.py: --epochs must be >= 1 and --runs >= 2")
-    cpu = platform.processor() or platform.machine()
+    cpu = next((line.split(":", 1)[1].strip() for line in _cpuinfo() if line.startswith("model name")), platform.machine())
     print(f"{cpu}; {args.preset}, {args.epochs} epochs per run, {args.runs} runs side by side")
     with tempfile.TemporaryDirectory() as tmp:
         for loop in LOOPS:
