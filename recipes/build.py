@@ -195,6 +195,8 @@ def build(cfg: Config, segment: int = 0) -> Components:
         noise=cfg.explore.noise,
         noise_scale=cfg.explore.noise_scale,
         random_eps=cfg.explore.random_eps,
+        random_eps_end=cfg.explore.random_eps_end,
+        annealing_num_steps=cfg.explore.anneal_steps,
         generator=seeds.generator("explore", segment),
     )
     explore_policy = TensorDictSequential(policy, exploration)
@@ -251,6 +253,8 @@ def build(cfg: Config, segment: int = 0) -> Components:
             resumed = load_training_state(
                 Path(cfg.log.out_dir) / cfg.log.resume, loss=loss, optim=optim, buffer=buffer if cfg.train.collect else None
             )
+    if resumed is not None:  # an annealed exploration continues where the run was, before any worker gets it
+        exploration.step(resumed.get("env_steps", 0))
     # every batch: train.batch_size agent rows, then demo.batch_size HER-relabelled demo rows flagged is_demo;
     # offline (bc): the demo buffer is the only data, with its own rows as the whole batch
     learn_from = (

@@ -129,7 +129,13 @@ class ExploreConfig:
     noise_scale: float = 0.2
     """Noise std (gaussian) or half-width (uniform), as a fraction of the action range's half-width."""
     random_eps: float = 0.3
-    """Probability of a uniformly random action at each step."""
+    """Probability of a uniformly random action at each step (at the start, with explore.random_eps_end)."""
+    random_eps_end: float | None = None
+    """Anneal the random-action probability linearly from explore.random_eps to this over explore.anneal_steps
+    env steps, then keep it (None: constant, the paper). For long tasks, where one random action drops a
+    carried block (docs/differences.md)."""
+    anneal_steps: int = 0
+    """Env steps of the explore.random_eps_end annealing."""
 
 
 @dataclass
@@ -404,6 +410,8 @@ RANGES: dict[str, Range] = {
     "agent.lambda_bc": _COUNT0,  # 0: no BC loss
     "explore.noise_scale": _COUNT0,
     "explore.random_eps": _PROB,
+    "explore.random_eps_end": _PROB,
+    "explore.anneal_steps": _COUNT0,
     "demo.batch_size": _COUNT,
     "demo.reset_prob": _PROB,
     "demo.curriculum_demos": _COUNT,
@@ -526,6 +534,13 @@ def config_problems(cfg: Config) -> list[str]:
     ):
         why = "set --demo.path" if demo.path is None else "it acts on training episodes (train.collect=False has none)"
         problems.append(f"{flag('demo.reset_prob')} {demo.reset_prob}: resets to demonstration states need demos; {why}")
+    explore = cfg.explore
+    annealed = explore.random_eps_end is not None
+    if valid("explore.random_eps_end", "explore.anneal_steps") and annealed and explore.anneal_steps == 0:
+        problems.append(
+            f"{flag('explore.random_eps_end')} {explore.random_eps_end}: anneals over {flag('explore.anneal_steps')} env steps; "
+            "set it >= 1"
+        )
     if valid("demo.curriculum", "demo.reset_prob") and demo.curriculum == "reverse" and demo.reset_prob == 0:
         problems.append(
             f"{flag('demo.curriculum')} reverse: orders resets to demonstration states; set "

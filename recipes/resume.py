@@ -20,6 +20,8 @@ ADDED_OPTIONS = {
     "agent.critics": 1,
     "agent.critic_layer_norm": False,
     "agent.q_filter_margin": 0.0,
+    "explore.random_eps_end": None,
+    "explore.anneal_steps": 0,
     "demo.curriculum": "uniform",
     "demo.curriculum_demos": None,
     "demo.curriculum_step": None,

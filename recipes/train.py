@@ -103,6 +103,8 @@ def _train(cfg: Config, c: Components) -> dict:
                 elapsed=elapsed,
                 epoch_seconds=time.perf_counter() - t_epoch,
             )
+            if cfg.explore.random_eps_end is not None:  # where the annealing is (the next cycle's probability)
+                metrics["train/random_eps"] = c.explore_policy.module[1].random_eps
             if c.curriculum is not None:
                 schedule = c.curriculum.stats()
                 metrics.update({"train/curriculum_remaining": schedule["remaining"], "train/curriculum_done": schedule["done"]})
@@ -163,6 +165,7 @@ def _collect(c: Components, batches, stats: EpochStats, timing: dict) -> int:
     episodes = episodes.exclude(*marks, *(("next", k) for k in marks))
     c.buffer.extend(episodes)
     update_normalizers(c.loss.actor, c.sampler, episodes)
+    c.explore_policy.module[1].step(episodes.shape[0])  # an annealed random-action probability follows the env steps
     return episodes.shape[0]
 
 

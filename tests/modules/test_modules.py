@@ -78,3 +78,39 @@ def test_random_actions_and_deterministic_mode():
         GoalExploration(low, high, random_eps=1.5)
     with pytest.raises(ValueError, match="noise must be"):
         GoalExploration(low, high, noise="ou")
+
+
+def test_random_actions_anneal_with_env_steps_and_travel_with_the_weights():
+    from tensordict import TensorDict as TD
+    from tensordict.nn import TensorDictSequential
+
+    low, high = torch.zeros(3), torch.ones(3)
+    exp = GoalExploration(
+        low,
+        high,
+        noise="uniform",
+        noise_scale=0.0,
+        random_eps=0.3,
+        random_eps_end=0.1,
+        annealing_num_steps=1000,
+        generator=torch.Generator().manual_seed(0),
+    )
+    base = torch.full((20_000, 3), 0.5)
+
+    def share_random():
+        return (exp(TD({"action": base.clone()}, [20_000]))["action"] != base).any(-1).float().mean().item()
+
+    assert exp.random_eps == pytest.approx(0.3) and abs(share_random() - 0.3) < 0.02
+    exp.step(500)  # halfway
+    assert exp.random_eps == pytest.approx(0.2) and abs(share_random() - 0.2) < 0.02
+    exp.step(400), exp.step(5000)  # past the end: it stays there
+    assert exp.random_eps == pytest.approx(0.1) and abs(share_random() - 0.1) < 0.02
+    # the current value is a buffer of the exploring policy: what a collector's weight sync sends
+    sent = TD.from_module(TensorDictSequential(exp))
+    assert float(sent.get(("module", "0", "eps"))) == pytest.approx(0.1)
+
+    constant = GoalExploration(low, high, random_eps=0.3)
+    constant.step(10_000)
+    assert constant.random_eps == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="annealing_num_steps >= 1"):
+        GoalExploration(low, high, random_eps=0.3, random_eps_end=0.0)

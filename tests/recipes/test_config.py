@@ -149,6 +149,11 @@ def test_rules_between_fields(tmp_path):
     assert f"--log.resume abc: no run directory {out / 'abc'}" in problems(log={"resume": "abc", "out_dir": str(out)})
     (out / "abc").mkdir(parents=True)
     assert problems(log={"resume": "abc", "out_dir": str(out)}) == ""
+    # an annealed exploration needs the env steps to anneal over
+    assert "--explore.random-eps-end 0.0: anneals over --explore.anneal-steps env steps; set it >= 1" in problems(
+        explore={"random_eps_end": 0.0}
+    )
+    assert problems(explore={"random_eps_end": 0.0, "anneal_steps": 1000}) == ""
 
 
 def test_a_missing_demo_set_is_made_only_for_the_default_path(tmp_path, monkeypatch):

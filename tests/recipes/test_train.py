@@ -46,7 +46,10 @@ def custom_config(tmp_path) -> Config:
         norm_eps=0.02,
         norm_clip=4.0,
     )
-    cfg.explore = dataclasses.replace(cfg.explore, noise="uniform", noise_scale=0.15, random_eps=0.05)
+    # annealed over the run's 2 epochs x 2 cycles x 300 env steps: 0.03 after the first epoch, 0.01 after the second
+    cfg.explore = dataclasses.replace(
+        cfg.explore, noise="uniform", noise_scale=0.15, random_eps=0.05, random_eps_end=0.01, anneal_steps=1200
+    )
     cfg.train = dataclasses.replace(
         cfg.train,
         epochs=2,
@@ -486,6 +489,8 @@ def _check_resume(r: Result, get) -> bool:
         and r.summary["env_steps"] == 2 * per_epoch
         and r.summary["updates"] == 2 * first.summary["updates"]
         and steps == [0, per_epoch, 2 * per_epoch]
+        # the annealed exploration continues from the env steps done before (fresh, it would be back at 1 epoch's)
+        and r.last["train/random_eps"] == pytest.approx(0.05 - 0.04 * 2 * per_epoch / 1200)
     )
 
 
@@ -596,6 +601,11 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
     "explore.noise": ("built", lambda r, get: r.c.explore_policy.module[1].noise == r.cfg.explore.noise),
     "explore.noise_scale": ("built", lambda r, get: r.c.explore_policy.module[1].noise_scale == r.cfg.explore.noise_scale),
     "explore.random_eps": ("built", lambda r, get: r.c.explore_policy.module[1].random_eps == r.cfg.explore.random_eps),
+    "explore.random_eps_end": ("ran", lambda r, get: r.last["train/random_eps"] == pytest.approx(r.cfg.explore.random_eps_end)),
+    "explore.anneal_steps": (
+        "ran",
+        lambda r, get: [h["train/random_eps"] for h in r.summary["history"]] == pytest.approx([0.03, 0.01]),
+    ),
     "demo.path": ("demo", _check_demo_path),
     # on the training env only: evaluation episodes start from the env's own resets
     "demo.reset_prob": (

@@ -1,4 +1,5 @@
-"""Exploration for DDPG+HER: a random action with probability ``random_eps``, else bounded noise."""
+"""Exploration for DDPG+HER: a random action with probability ``random_eps`` (constant, or annealed over env
+steps), else bounded noise."""
 
 from __future__ import annotations
 
@@ -24,13 +25,20 @@ class GoalExploration(TensorDictModuleBase):
     Active only under ``ExplorationType.RANDOM`` (or outside any ``set_exploration_type`` context),
     as TorchRL's own exploration modules; under ``DETERMINISTIC`` it passes actions through.
 
+    With ``random_eps_end`` the probability is annealed, as TorchRL's ``AdditiveGaussianModule`` anneals
+    its sigma: :meth:`step` counts env steps, and ``random_eps`` goes linearly from its initial value to
+    ``random_eps_end`` over ``annealing_num_steps`` of them, then stays there. The current value is a buffer
+    (``eps``): a collector's weight sync sends it to its workers with the policy's weights.
+
     Args:
         action_low, action_high: action bounds (``env.action_spec.space.low/high``).
 
     Keyword Args:
         noise: ``"gaussian"`` or ``"uniform"``.
         noise_scale: std (gaussian) or half-width (uniform) as a fraction of ``max_u``.
-        random_eps: probability of a uniformly random action.
+        random_eps: probability of a uniformly random action (at the start, with ``random_eps_end``).
+        random_eps_end: the probability after ``annealing_num_steps`` env steps (None: constant).
+        annealing_num_steps: env steps of the linear annealing (>= 1 with ``random_eps_end``).
         action_key: the action entry.
         generator: the ``torch.Generator`` of the noise and random actions (a run's own stream,
             :meth:`~torchrl_demo.trainers.SeedTree.generator`); None: torch's global generator.
@@ -52,6 +60,8 @@ class GoalExploration(TensorDictModuleBase):
         noise: str = "gaussian",
         noise_scale: float = 0.2,
         random_eps: float = 0.3,
+        random_eps_end: float | None = None,
+        annealing_num_steps: int = 0,
         action_key: NestedKey = "action",
         generator: torch.Generator | None = None,
     ):
@@ -62,7 +72,17 @@ class GoalExploration(TensorDictModuleBase):
             raise ValueError(f"GoalExploration: random_eps must be in [0, 1], got {random_eps!r}.")
         if noise_scale < 0:
             raise ValueError(f"GoalExploration: noise_scale must be >= 0, got {noise_scale!r}.")
-        self.noise, self.noise_scale, self.random_eps = noise, float(noise_scale), float(random_eps)
+        if random_eps_end is not None and not (0.0 <= random_eps_end <= 1.0 and annealing_num_steps >= 1):
+            raise ValueError(
+                f"GoalExploration: random_eps_end must be in [0, 1] with annealing_num_steps >= 1, got "
+                f"{random_eps_end!r} and {annealing_num_steps!r}."
+            )
+        self.noise, self.noise_scale = noise, float(noise_scale)
+        self.random_eps_init = float(random_eps)
+        self.random_eps_end = None if random_eps_end is None else float(random_eps_end)
+        self.annealing_num_steps = int(annealing_num_steps)
+        self.register_buffer("eps", torch.tensor(float(random_eps), dtype=torch.float64))
+        self.frames = 0
         self.action_key = action_key
         self.generator = generator
         self.in_keys = [action_key]
@@ -71,6 +91,20 @@ class GoalExploration(TensorDictModuleBase):
         high = torch.as_tensor(action_high, dtype=torch.float32)
         self.register_buffer("low", low)
         self.register_buffer("high", high)
+
+    @property
+    def random_eps(self) -> float:
+        """The current probability of a random action."""
+        return float(self.eps)
+
+    def step(self, frames: int = 1) -> None:
+        """Counts ``frames`` more env steps and sets ``random_eps`` where the annealing has got to (nothing
+        without ``random_eps_end``). A resumed run calls it once with the env steps it had done."""
+        self.frames += int(frames)
+        if self.random_eps_end is None:
+            return
+        done = min(self.frames / self.annealing_num_steps, 1.0)
+        self.eps.fill_(self.random_eps_init + (self.random_eps_end - self.random_eps_init) * done)
 
     def __getstate__(self):
         # The generator travels as its state in plain bytes: a worker process (TorchRL's multiprocess
@@ -107,7 +141,7 @@ class GoalExploration(TensorDictModuleBase):
             noise = (rand(shape) * 2 - 1) * self.noise_scale
         action = torch.maximum(torch.minimum(action + noise * half, self.high), self.low)
         random_action = self.low + rand(shape) * (self.high - self.low)
-        pick = rand(shape[:-1] + (1,)) < self.random_eps
+        pick = rand(shape[:-1] + (1,)) < self.eps.to(action.device)
         return torch.where(pick, random_action, action)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
