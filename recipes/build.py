@@ -213,6 +213,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
         lambda_bc=cfg.agent.lambda_bc,
         q_filter=cfg.agent.q_filter,
         q_filter_margin=cfg.agent.q_filter_margin,
+        q_filter_return=cfg.agent.q_filter_return,
         bc_reduction=cfg.agent.bc_reduction,
     ).to(cfg.train.device)
     optim = DDPGOptimizers.adam(
@@ -222,7 +223,9 @@ def build(cfg: Config, segment: int = 0) -> Components:
         weight_decay=cfg.agent.weight_decay,
         critic_weight_decay=cfg.agent.critic_weight_decay,
     )
-    sampler = HERSampler(reward_fn, strategy=cfg.her.strategy, k=cfg.her.k)
+    # --agent.q-filter-return: the demo rows carry their returns, and the agent rows too (one batch layout)
+    return_gamma = cfg.agent.gamma if cfg.agent.q_filter_return else None
+    sampler = HERSampler(reward_fn, strategy=cfg.her.strategy, k=cfg.her.k, return_gamma=return_gamma)
     buffer = TensorDictReplayBuffer(
         storage=PackedTensorStorage(cfg.train.buffer_size),
         sampler=sampler,
@@ -240,6 +243,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
             batch_size=cfg.demo.batch_size,
             strategy=cfg.her.strategy,
             k=cfg.her.k,
+            return_gamma=return_gamma,
             generator=seeds.generator("demo_replay", segment),
         )
         # demos feed the normaliser too, as in baselines

@@ -95,6 +95,9 @@ class AgentConfig:
     """LayerNorm in the critic's hidden layers (Linear-LayerNorm-ReLU, as RLPD's and RFCL's critics)."""
     q_filter_margin: float = 0.0
     """Clone a demo action where Q(s, a) + margin > Q(s, pi(s)); 0: the paper's strict Q-filter."""
+    q_filter_return: bool = False
+    """The Q-filter's value of a demo action is max(Q(s, a), the demonstration's own discounted return from s
+    under the row's goal): clone where the actor is rated below what the demonstration achieved (docs/differences.md)."""
     action_l2: float = 1.0
     """Weight of the actor's action penalty mean ((pi - centre) / half-range)^2 (baselines' (pi / max_u)^2)."""
     clip_target: bool = True
@@ -535,6 +538,8 @@ def config_problems(cfg: Config) -> list[str]:
         why = "set --demo.path" if demo.path is None else "it acts on training episodes (train.collect=False has none)"
         problems.append(f"{flag('demo.reset_prob')} {demo.reset_prob}: resets to demonstration states need demos; {why}")
     explore = cfg.explore
+    if valid("agent.q_filter_return", "agent.q_filter") and agent.q_filter_return and not agent.q_filter:
+        problems.append(f"{flag('agent.q_filter_return')}: changes the Q-filter; it needs {flag('agent.q_filter')}")
     annealed = explore.random_eps_end is not None
     if valid("explore.random_eps_end", "explore.anneal_steps") and annealed and explore.anneal_steps == 0:
         problems.append(

@@ -357,3 +357,32 @@ def test_reward_input_is_explicit_where_the_signature_does_not_tell():
         HERSampler(reward, reward_input="td")
     assert HERSampler(lambda ag, g: reward(ag, g)).reward_input == "goals"
     assert HERSampler(lambda td: reward(td["next", "achieved_goal"], td["desired_goal"])).reward_input == "tensordict"
+
+
+def _expected_return(t: int, T: int, goal_step: int | None, gamma: float) -> float:
+    """G_t of a row at step t of an episode of T steps whose goal is reached at exactly one next state,
+    s_{goal_step} (None: never): reward 0 at k = goal_step - 1, -1 elsewhere, the last reward repeated."""
+    rewards = [0.0 if goal_step is not None and k + 1 == goal_step else -1.0 for k in range(t, T)]
+    return sum(gamma**i * r for i, r in enumerate(rewards)) + gamma ** (T - t) * rewards[-1] / (1 - gamma)
+
+
+@pytest.mark.parametrize("capacity", [10_000, 10])  # 10: the last episode wraps around the ring
+def test_returns_follow_each_rows_relabelled_goal_to_its_episodes_end(capacity):
+    gamma = 0.9
+    rb, sampler = make_rb(capacity=capacity, batch_size=2000, return_gamma=gamma)
+    lengths = {0: 4, 1: 4, 2: 4}
+    for e in range(3):
+        rb.extend(episodes([4], first_id=e))
+    batch = rb.sample()
+    assert batch["return_to_go"].shape == (2000, 1)
+    t, goal = batch["observation"][:, 1].long(), batch["desired_goal"]
+    relabelled = batch["her_relabelled"]
+    for i in range(2000):
+        T = lengths[int(batch["observation"][i, 0])]
+        step = int(goal[i, 1]) if relabelled[i] else None
+        assert float(batch["return_to_go"][i]) == pytest.approx(_expected_return(int(t[i]), T, step, gamma), abs=1e-5)
+    assert relabelled.any() and (~relabelled).any()
+    # rows that keep the unreachable goal cost -1 at every step, forever
+    assert torch.allclose(batch["return_to_go"][~relabelled], torch.tensor(-1 / (1 - gamma)))
+    with pytest.raises(ValueError, match="return_gamma must be in"):
+        HERSampler(SparseGoalReward(0.05), return_gamma=1.0)

@@ -172,3 +172,25 @@ def test_under_bfloat16_autocast_the_q_filter_decides_as_in_float32():
     assert 0.3 < exact.float().mean() < 0.7  # a filter with work to do
     assert (exact == mixed).float().mean() >= 0.98
     assert abs(exact.float().mean() - mixed.float().mean()) < 0.02
+
+
+def test_q_filter_with_demonstration_returns_takes_the_larger_of_critic_and_return():
+    q_demo = torch.tensor([[-1.0], [-1.2], [-2.0], [-3.0]])
+    q_pi = torch.full((4, 1), -1.1)
+    returns = torch.tensor([[-5.0], [-1.0], [-1.2], [-1.1]])
+    out = q_filtered_bc(torch.zeros(4, 2), torch.ones(4, 2), q_demo, q_pi, demo_return=returns)
+    # row 0: the critic alone; rows 1: the return beats the actor; 2, 3: neither does (ties are rejected)
+    assert out["bc_accept"].item() == pytest.approx(2 / 4)
+    assert out["loss_bc"].item() == pytest.approx((2 + 2) / 4)
+    assert out["q_demo_minus_pi"].item() == pytest.approx(float((q_demo - q_pi).mean()))  # the critic's own gap
+
+    _, actor, critic = make_actor_critic(3, 2, -torch.ones(2), torch.ones(2), hidden=(8,))
+    loss = GoalDDPGLoss(actor, critic, gamma=0.5, q_filter_return=True)
+    const(loss.critic.net, -1.0)  # every action is worth -1 to the critic: the strict filter alone takes none
+    td = batch(demo=torch.tensor([True, True, True, False, False, False]))
+    td["return_to_go"] = torch.tensor([[-0.5], [-1.0], [-3.0], [0.0], [0.0], [0.0]])
+    assert loss(td)["bc_accept"].item() == pytest.approx(1 / 3)  # only the demo row whose return beats -1
+    with pytest.raises(KeyError, match="HERSampler\\(return_gamma=gamma\\)"):
+        loss(batch(demo=torch.tensor([True, True, True, False, False, False])))
+    with pytest.raises(ValueError, match="needs q_filter=True"):
+        GoalDDPGLoss(actor, critic, q_filter=False, q_filter_return=True)

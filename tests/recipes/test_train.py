@@ -368,7 +368,13 @@ def critic(store):
 
     cfg = _with(
         custom_config(store),
-        agent={"critics": 2, "critic_layer_norm": True, "q_filter_margin": 0.1, "critic_weight_decay": 2e-5},
+        agent={
+            "critics": 2,
+            "critic_layer_norm": True,
+            "q_filter_margin": 0.1,
+            "q_filter_return": True,
+            "critic_weight_decay": 2e-5,
+        },
         log={"verbose": True},
     )
     with pytest.MonkeyPatch.context() as mp:
@@ -572,6 +578,13 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
         ),
     ),
     "agent.q_filter_margin": ("critic", lambda r, get: r.c.loss.q_filter_margin == r.cfg.agent.q_filter_margin),
+    # the filter reads the rows' returns, which the HER sampler computes with the loss's discount
+    "agent.q_filter_return": (
+        "critic",
+        lambda r, get: (
+            r.c.loss.q_filter_return and r.c.sampler.return_gamma == r.cfg.agent.gamma and not get("built").c.loss.q_filter_return
+        ),
+    ),
     "agent.action_l2": ("built", lambda r, get: r.c.loss.action_l2 == r.cfg.agent.action_l2),
     # on (the default) the clip follows the task reward's range: [-1/(1-gamma), 0] on Fetch
     "agent.clip_target": (

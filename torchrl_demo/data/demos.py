@@ -345,6 +345,7 @@ def make_demo_buffer(
     batch_size: int,
     strategy: str = "future",
     k: float = 4,
+    return_gamma: float | None = None,
     generator: torch.Generator | None = None,
 ) -> TensorDictReplayBuffer:
     """A buffer holding exactly the demo transitions, relabelled by a :class:`HERSampler`.
@@ -358,7 +359,8 @@ def make_demo_buffer(
 
     Keyword Args:
         batch_size: rows per ``sample()``.
-        strategy, k: the :class:`HERSampler`'s.
+        strategy, k, return_gamma: the :class:`HERSampler`'s (``return_gamma``: each row's return, for
+            ``GoalDDPGLoss(q_filter_return=True)``).
         generator: the ``torch.Generator`` of its sampling and relabelling (None: torch's global one).
 
     Returns:
@@ -368,7 +370,7 @@ def make_demo_buffer(
     flat = episodes.reshape(-1) if episodes.ndim == 2 else episodes
     flat = flat.select(*REQUIRED_KEYS).clone()  # simulator states are for resets, not for replay
     flat.set(IS_DEMO_KEY, torch.ones(flat.shape[0], dtype=torch.bool))
-    sampler = HERSampler(reward_fn, strategy=strategy, k=k)
+    sampler = HERSampler(reward_fn, strategy=strategy, k=k, return_gamma=return_gamma)
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(flat.shape[0]), sampler=sampler, batch_size=batch_size, generator=generator
     )

@@ -186,6 +186,13 @@ class HERSampler(Sampler):
         reward_input: ``"goals"`` or ``"tensordict"``, the form of ``reward_fn``; ``None``
             (default) reads it from the signature (two required positional arguments: goals, one:
             a tensordict) and raises ``TypeError`` where the signature does not tell.
+        return_gamma: with a discount, every sampled row also gets its episode's discounted return from
+            that row on under the row's (relabelled) goal, ``G_t = sum_{k=t}^{T-1} gamma^(k-t) r_k +
+            gamma^(T-t) r_{T-1} / (1 - gamma)`` (the last reward taken to repeat after the episode's end, so
+            a goal held at the end is worth 0 from there and one never reached keeps costing), written to
+            ``return_key`` (``[B, 1]``). ``GoalDDPGLoss(q_filter_return=True)`` reads it on demo rows.
+            Needs a ``reward_fn`` of goals. None (default): no returns.
+        return_key: where the return is written.
 
     Examples:
         >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -211,6 +218,8 @@ class HERSampler(Sampler):
         traj_key: NestedKey | None = ("collector", "traj_ids"),
         relabelled_key: NestedKey | None = "her_relabelled",
         reward_input: str | None = None,
+        return_gamma: float | None = None,
+        return_key: NestedKey = "return_to_go",
     ):
         if strategy not in HER_STRATEGIES:
             raise ValueError(f"HERSampler: unknown strategy {strategy!r}; expected one of {HER_STRATEGIES}.")
@@ -220,6 +229,12 @@ class HERSampler(Sampler):
             raise TypeError(f"HERSampler: reward_fn must be callable, got {type(reward_fn).__name__}.")
         self.reward_fn = reward_fn
         self.reward_input = _reward_input(reward_fn, reward_input)
+        if return_gamma is not None and not (0.0 <= return_gamma < 1.0 and self.reward_input == "goals"):
+            raise ValueError(
+                f"HERSampler: return_gamma must be in [0, 1) with a reward_fn of goals, got {return_gamma!r} and a "
+                f"reward_fn of {self.reward_input}."
+            )
+        self.return_gamma, self.return_key = return_gamma, return_key
         self.strategy = strategy
         self.k = float(k)
         self.relabel_prob = 1.0 - 1.0 / (1.0 + self.k)
@@ -266,7 +281,14 @@ class HERSampler(Sampler):
             )
         index = _randint(n, batch_size, self._rng, to_end.device)
         relabel, goal_index = self._goal_rows(index, to_end, from_start, storage.max_size)
-        self._local.pending = (relabel, _read(storage, self.next_achieved_goal_key, goal_index))
+        future = None
+        if self.return_gamma is not None:  # the achieved goals from each row to its episode's end
+            left = to_end[index]
+            steps = torch.arange(int(left.max()) + 1, device=index.device)
+            rows = (index.unsqueeze(-1) + steps) % storage.max_size
+            ags = _read(storage, self.next_achieved_goal_key, rows.reshape(-1))
+            future = (ags.reshape(*rows.shape, -1), steps <= left.unsqueeze(-1))
+        self._local.pending = (relabel, _read(storage, self.next_achieved_goal_key, goal_index), future)
         return index, {}
 
     def _goal_rows(self, index, to_end, from_start, capacity):
@@ -290,9 +312,11 @@ class HERSampler(Sampler):
         self._local.pending = None
         return self.relabel(data, *pending)
 
-    def relabel(self, data: TensorDictBase, relabel: torch.Tensor, goals: torch.Tensor) -> TensorDictBase:
+    def relabel(self, data: TensorDictBase, relabel: torch.Tensor, goals: torch.Tensor, future=None) -> TensorDictBase:
         """Sets the goal of rows where ``relabel`` is True to ``goals`` (``[B, goal_dim]``, one per
-        row; unused where ``relabel`` is False) and recomputes every row's reward."""
+        row; unused where ``relabel`` is False) and recomputes every row's reward; with ``future``
+        (``(achieved goals [B, L, goal_dim] from each row to its episode's end, valid mask [B, L])``) also
+        its discounted return (``return_gamma``)."""
         original = data.get(self.desired_goal_key)
         relabel = relabel.to(original.device)
         goal = torch.where(relabel.unsqueeze(-1), goals.to(original.device, original.dtype), original)
@@ -311,7 +335,19 @@ class HERSampler(Sampler):
         data.set(self.reward_key, reward)
         if self.relabelled_key is not None:
             data.set(self.relabelled_key, relabel)
+        if future is not None:
+            data.set(self.return_key, self._returns(goal, *future).reshape(*data.batch_size, 1).to(reward.dtype))
         return data
+
+    def _returns(self, goal: torch.Tensor, ags: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``G_t`` of each row (see ``return_gamma``) from the achieved goals ahead of it."""
+        ags, valid = ags.to(goal.device, goal.dtype), valid.to(goal.device)
+        rewards = self.reward_fn(ags, goal.unsqueeze(-2).expand_as(ags)).reshape(valid.shape).double()
+        gamma = self.return_gamma
+        discounts = gamma ** torch.arange(valid.shape[-1], device=goal.device, dtype=torch.float64)
+        length = valid.sum(-1)  # rows from this one to the episode's end, this one included
+        last = rewards.gather(-1, (length - 1).unsqueeze(-1)).squeeze(-1)
+        return (rewards * discounts * valid).sum(-1) + gamma**length * last / (1 - gamma)
 
     def sample_episodes(self, episodes: TensorDictBase, batch_size: int) -> TensorDictBase:
         """Draws ``batch_size`` relabelled transitions from in-memory flat episodes (not a buffer).
@@ -331,7 +367,7 @@ class HERSampler(Sampler):
         index = _randint(n, batch_size, self._rng, to_end.device)
         relabel, goal_index = self._goal_rows(index, to_end, from_start, n)
         goals = episodes.get(self.next_achieved_goal_key)[goal_index]
-        return self.relabel(episodes[index], relabel, goals)
+        return self.relabel(episodes[index], relabel, goals)  # no returns here: they are for the loss's batches
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:

@@ -106,6 +106,7 @@ def q_filtered_bc(
     use_q_filter: bool = True,
     reduction: Reduction = "sum",
     margin: float = 0.0,
+    demo_return: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """The weighted BC term on demo rows only, and its detached diagnostics.
 
@@ -114,6 +115,8 @@ def q_filtered_bc(
     accepted rows (``reduction="mean"``; 0 when none is accepted). The mask has no gradient.
 
     ``margin``: the filter's :func:`q_filter` margin (0: the paper's strict comparison).
+    ``demo_return``: the demonstrations' own discounted returns from ``s_i``; the filter then compares
+    ``max(Q(s_i, a_i), G_i)`` with ``Q(s_i, pi(s_i))`` (the diagnostics keep the critic's ``Q(s_i, a_i)``).
 
     ``lambda_bc=None`` (default) normalises per demo row once: ``1 / N_D`` (N_D = the demo rows
     given, the paper's weight) for the sum; 1 for the mean, which is already per row.
@@ -128,6 +131,7 @@ def q_filtered_bc(
         use_q_filter: apply the Q-filter (False: every demo row is cloned).
         reduction: ``"sum"`` or ``"mean"``.
         margin: the filter's margin.
+        demo_return: ``G_i`` of the demo rows, ``q_demo_action``'s shape (None: the critic's value alone).
 
     Returns:
         A dict: ``loss_bc`` (with gradient to ``policy_action`` only) and, detached, ``bc_accept``
@@ -143,7 +147,8 @@ def q_filtered_bc(
     if use_q_filter:
         if q_demo_action is None or q_policy_action is None:
             raise ValueError("q_filtered_bc: the Q-filter needs Q(s, a_demo) and Q(s, pi(s)).")
-        keep = q_filter(q_demo_action, q_policy_action, margin)
+        demo_value = q_demo_action if demo_return is None else torch.maximum(q_demo_action, demo_return)
+        keep = q_filter(demo_value, q_policy_action, margin)
     else:
         keep = torch.ones(n, dtype=torch.bool, device=policy_action.device)
     per_row = _squared_error(policy_action, demo_action)

@@ -77,6 +77,11 @@ class GoalDDPGLoss(LossModule):
             (the paper's; 1 with ``bc_reduction="mean"``); 0: no BC term and no demo mask needed.
         q_filter: clone only demo rows where ``Q(s, a) > Q(s, pi(s))``.
         q_filter_margin: clone where ``Q(s, a) + margin > Q(s, pi(s))`` (0: the paper's filter).
+        q_filter_return: the filter's value of a demo action is ``max(Q(s, a), G)``, ``G`` the demonstration's
+            own discounted return from ``s`` under the row's goal (``return_to_go``, written by
+            ``HERSampler(return_gamma=gamma)``): a demonstration that goes on to reach the goal is cloned
+            where the critic rates the actor below what the demonstration achieved, however the critic rates
+            the demonstration's single action (as self-imitation learning's ``max(R - V, 0)``).
         bc_reduction: "sum" over the accepted demo rows (paper) or "mean" over them.
 
     Examples:
@@ -102,6 +107,7 @@ class GoalDDPGLoss(LossModule):
             reward: reward of the transition.
             terminated: true terminal states (no bootstrap); truncation is ignored on purpose.
             is_demo: bool mask of demonstration rows (read unless ``lambda_bc == 0``).
+            return_to_go: the demo rows' discounted returns ``[B, 1]`` (read with ``q_filter_return``).
             value_target: the critic targets ``y_t`` ``[B, 1]``, if the batch has them (e.g.
                 computed by :meth:`value_target` for several batches at once, as
                 :func:`~torchrl_demo.trainers.update` does); otherwise computed here.
@@ -114,6 +120,7 @@ class GoalDDPGLoss(LossModule):
         terminated: NestedKey = ("next", "terminated")
         is_demo: NestedKey = "is_demo"
         value_target: NestedKey = "value_target"
+        return_to_go: NestedKey = "return_to_go"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -131,6 +138,7 @@ class GoalDDPGLoss(LossModule):
         lambda_bc: float | None = None,
         q_filter: bool = True,
         q_filter_margin: float = 0.0,
+        q_filter_return: bool = False,
         bc_reduction: Reduction = "sum",
     ):
         super().__init__()
@@ -162,6 +170,9 @@ class GoalDDPGLoss(LossModule):
         if q_filter_margin < 0:
             raise ValueError(f"GoalDDPGLoss: q_filter_margin must be >= 0, got {q_filter_margin!r}.")
         self.q_filter_margin = float(q_filter_margin)
+        if q_filter_return and not q_filter:
+            raise ValueError("GoalDDPGLoss: q_filter_return changes the Q-filter; it needs q_filter=True.")
+        self.q_filter_return = bool(q_filter_return)
 
     @property
     def uses_bc(self) -> bool:
@@ -184,7 +195,7 @@ class GoalDDPGLoss(LossModule):
             k.reward,
             k.terminated,
         ]
-        return keys + ([k.is_demo] if self.uses_bc else [])
+        return keys + ([k.is_demo] if self.uses_bc else []) + ([k.return_to_go] if self.q_filter_return else [])
 
     def _next(self, key: NestedKey) -> tuple:
         return ("next",) + ((key,) if isinstance(key, str) else tuple(key))
@@ -250,6 +261,15 @@ class GoalDDPGLoss(LossModule):
         demo = demo_mask(
             td, k.is_demo, f"GoalDDPGLoss(lambda_bc={self.lambda_bc})", hint="pass lambda_bc=0 to train without demonstrations"
         )
+        returns = None
+        if self.q_filter_return:
+            returns = td.get(k.return_to_go, None)
+            if returns is None:
+                raise KeyError(
+                    f"GoalDDPGLoss(q_filter_return=True): the batch has no {k.return_to_go!r} entry; sample the demo "
+                    "rows with HERSampler(return_gamma=gamma)."
+                )
+            returns = returns.reshape(q.shape)[demo].to(q.dtype)
         out = q_filtered_bc(
             pi[demo],
             td.get(k.action)[demo],
@@ -259,6 +279,7 @@ class GoalDDPGLoss(LossModule):
             use_q_filter=self.q_filter,
             reduction=self.bc_reduction,
             margin=self.q_filter_margin,
+            demo_return=returns,
         )
         out["demo_rows"] = demo.sum().to(torch.float32)
         return out
