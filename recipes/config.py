@@ -79,7 +79,10 @@ class AgentConfig:
     gamma: float = 0.98
     """Discount factor."""
     polyak: float = 0.95
-    """Target update: target <- polyak * target + (1 - polyak) * online, once per cycle."""
+    """Target update: target <- polyak * target + (1 - polyak) * online, every agent.target_every gradient steps."""
+    target_every: int | None = 40
+    """Gradient steps per target update, counted over the run (40: baselines' one per cycle on Fetch, 2 episodes
+    of 50 steps at 0.4 updates per step); None: one per cycle, after its updates, whatever its length."""
     actor_lr: float = 1e-3
     """Adam learning rate of the actor."""
     critic_lr: float = 1e-3
@@ -400,6 +403,7 @@ RANGES: dict[str, Range] = {
     "agent.hidden": _COUNT,  # each width; () is a linear network
     "agent.gamma": Range(0, 1, open_low=True, open_high=True),
     "agent.polyak": _PROB,
+    "agent.target_every": _COUNT,
     "agent.actor_lr": _POSITIVE,
     "agent.critic_lr": _POSITIVE,
     "agent.weight_decay": _COUNT0,

@@ -21,6 +21,7 @@ ADDED_OPTIONS = {
     "agent.critic_layer_norm": False,
     "agent.q_filter_margin": 0.0,
     "agent.q_filter_return": False,
+    "agent.target_every": None,
     "explore.random_eps_end": None,
     "explore.anneal_steps": 0,
     "demo.curriculum": "uniform",

@@ -86,7 +86,7 @@ def _train(cfg: Config, c: Components) -> dict:
             for _ in range(cfg.train.cycles):
                 if batches is not None:
                     env_steps += _collect(c, batches, stats, timing)
-                terms.append(_learn(cfg, c, autocast, timing))
+                terms.append(_learn(cfg, c, autocast, timing, updates))
                 updates += cfg.updates_per_cycle()
             ev = _evaluate(cfg, c, timing)
             elapsed = time.perf_counter() - start
@@ -169,12 +169,21 @@ def _collect(c: Components, batches, stats: EpochStats, timing: dict) -> int:
     return episodes.shape[0]
 
 
-def _learn(cfg: Config, c: Components, autocast, timing: dict) -> dict:
+def _learn(cfg: Config, c: Components, autocast, timing: dict, updates: int) -> dict:
     """train.updates_per_step x the cycle's env steps gradient steps on relabelled batches (+ N_D demo rows),
-    then one target update; the sync collector's workers then get the new weights (async: the collector
-    sends them itself when it hands over the next batch, see recipes.build.make_collector)."""
+    with a target update every agent.target_every of the run's gradient steps (``updates`` before this
+    cycle); the sync collector's workers then get the new weights (async: the collector sends them itself
+    when it hands over the next batch, see recipes.build.make_collector)."""
     terms = update(
-        c.loss, c.optim, c.learn_from, cfg.updates_per_cycle(), device=cfg.train.device, autocast=autocast, timing=timing
+        c.loss,
+        c.optim,
+        c.learn_from,
+        cfg.updates_per_cycle(),
+        target_every=cfg.agent.target_every,
+        updates_before=updates,
+        device=cfg.train.device,
+        autocast=autocast,
+        timing=timing,
     )
     if c.collector is not None and cfg.train.collector != "async":
         c.collector.update_policy_weights_()

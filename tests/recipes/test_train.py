@@ -38,6 +38,7 @@ def custom_config(tmp_path) -> Config:
         hidden=(32, 16),
         gamma=0.9,
         polyak=0.8,
+        target_every=2,  # 3 updates per cycle: target updates cross the cycles
         actor_lr=3e-4,
         critic_lr=2e-4,
         weight_decay=1e-5,
@@ -137,19 +138,25 @@ class Result:
 
 
 def run_main(cfg: Config) -> Result:
-    """``main(cfg)``, recording its stderr and the epochs of its saved states."""
-    saved = []
-    real = train.save_training_state
+    """``main(cfg)``, recording its stderr, the epochs of its saved states and the target-update schedule
+    of every update call (``extra["updates"]``: ``(num_updates, target_every, updates_before)``)."""
+    saved, updates = [], []
+    real_save, real_update = train.save_training_state, train.update
 
     def recording(*args, **kwargs):
         saved.append(kwargs["extra"]["epoch"])
-        return real(*args, **kwargs)
+        return real_save(*args, **kwargs)
+
+    def recording_update(loss, optim, buffer, num_updates, **kwargs):
+        updates.append((num_updates, kwargs.get("target_every"), kwargs.get("updates_before")))
+        return real_update(loss, optim, buffer, num_updates, **kwargs)
 
     err = _Terminal()  # the progress bar draws only on a terminal
     with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stderr(err):
         mp.setattr(train, "save_training_state", recording)
+        mp.setattr(train, "update", recording_update)
         summary = main(cfg)
-    return Result(cfg, summary=summary, stderr=err.getvalue(), saved_epochs=saved)
+    return Result(cfg, summary=summary, stderr=err.getvalue(), saved_epochs=saved, extra={"updates": updates})
 
 
 class _Terminal(io.StringIO):
@@ -494,6 +501,8 @@ def _check_resume(r: Result, get) -> bool:
         and r.summary["history"][0]["train/epoch"] == 2
         and r.summary["env_steps"] == 2 * per_epoch
         and r.summary["updates"] == 2 * first.summary["updates"]
+        # target updates keep counting the run's gradient steps
+        and r.extra["updates"] == [(first.summary["updates"], r.cfg.agent.target_every, first.summary["updates"])]
         and steps == [0, per_epoch, 2 * per_epoch]
         # the annealed exploration continues from the env steps done before (fresh, it would be back at 1 epoch's)
         and r.last["train/random_eps"] == pytest.approx(0.05 - 0.04 * 2 * per_epoch / 1200)
@@ -545,6 +554,13 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
     ),
     "agent.gamma": ("built", lambda r, get: r.c.loss.gamma == r.cfg.agent.gamma),
     "agent.polyak": ("built", lambda r, get: r.c.loss.polyak == r.cfg.agent.polyak),
+    # every cycle's update counts its target updates from the run's gradient steps so far (torchrl_demo.trainers.update)
+    "agent.target_every": (
+        "ran",
+        lambda r, get: (
+            r.extra["updates"] == [(3, r.cfg.agent.target_every, 3 * i) for i in range(4)] and r.cfg.agent.target_every != 40
+        ),
+    ),
     "agent.actor_lr": ("built", lambda r, get: r.c.optim.actor.param_groups[0]["lr"] == r.cfg.agent.actor_lr),
     "agent.critic_lr": ("built", lambda r, get: r.c.optim.critic.param_groups[0]["lr"] == r.cfg.agent.critic_lr),
     "agent.weight_decay": (

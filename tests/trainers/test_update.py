@@ -96,9 +96,9 @@ def _state(loss) -> dict:
     return {k: v.detach().clone() for k, v in loss.state_dict().items()}
 
 
-def _reference_update(loss, optim, buffer, demos, n, batch_size, demo_batch_size):
+def _reference_update(loss, optim, buffer, demos, n, batch_size, demo_batch_size, target=True):
     """One draw and one full loss (its targets inside) per step; the draws are the rows ``update`` draws at
-    once: the same generators, consumed in the same order, cut per step."""
+    once: the same generators, consumed in the same order, cut per step. Then a target update (``target``)."""
     agent_rows = buffer.sample(n * batch_size)
     demo_rows = demos.sample(n * demo_batch_size) if demos is not None else None
     for i in range(n):
@@ -113,7 +113,8 @@ def _reference_update(loss, optim, buffer, demos, n, batch_size, demo_batch_size
         sum(v for k, v in out.items() if k.startswith("loss_")).backward()
         optim.actor.step()
         optim.critic.step()
-    loss.update_targets()
+    if target:
+        loss.update_targets()
 
 
 @pytest.mark.parametrize("with_demos", [True, False])
@@ -131,6 +132,40 @@ def test_update_equals_one_draw_and_one_target_per_step(with_demos):
     assert any(k.startswith("actor.net") for k in moved) and any(k.startswith("target_critic") for k in moved)
     for k in after_a:
         torch.testing.assert_close(after_a[k], after_b[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_target_every_counts_gradient_steps_across_calls():
+    """Two calls of 10 steps with a target update every 4 steps of the run: target updates after steps 4, 8,
+    12, 16 and 20, the networks as a per-step loop that updates its targets there."""
+    loss_a, optim_a, buffer_a, demos_a = _setup()
+    loss_b, optim_b, buffer_b, demos_b = _setup()
+    calls = []
+    real = loss_a.update_targets
+    loss_a.update_targets = lambda: (calls.append(1), real())[1]
+    update(loss_a, optim_a, _mix(buffer_a, demos_a), 10, target_every=4, updates_before=0)
+    assert len(calls) == 2  # after steps 4 and 8; steps 9-10 wait for the next call
+    update(loss_a, optim_a, _mix(buffer_a, demos_a), 10, target_every=4, updates_before=10)
+    assert len(calls) == 5
+    # the draws of each stretch between target updates come in one call per buffer, as in update
+    for steps, target in [(4, True), (4, True), (2, False), (2, True), (4, True), (4, True)]:
+        _reference_update(loss_b, optim_b, buffer_b, demos_b, steps, 32, 16, target=target)
+    after_a, after_b = _state(loss_a), _state(loss_b)
+    for k in after_a:
+        torch.testing.assert_close(after_a[k], after_b[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+@pytest.mark.parametrize(
+    ("n", "every", "before", "expected"), [(40, 40, 0, 1), (80, 40, 80, 2), (40, 30, 20, 2), (5, 40, 0, 0), (0, 40, 0, 0)]
+)
+def test_target_every_number_of_target_updates(n, every, before, expected):
+    loss, optim, buffer, demos = _setup()
+    calls = []
+    real = loss.update_targets
+    loss.update_targets = lambda: (calls.append(1), real())[1]
+    update(loss, optim, _mix(buffer, demos), n, target_every=every, updates_before=before)
+    assert len(calls) == expected
+    with pytest.raises(ValueError, match="target_every must be >= 1"):
+        update(loss, optim, _mix(buffer, demos), 1, target_every=0)
 
 
 def test_update_draws_in_several_calls_when_rows_exceed_max_rows():

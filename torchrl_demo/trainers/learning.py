@@ -142,13 +142,17 @@ def update(
     buffer: ReplayBuffer | DemoMixReplayBuffer,
     num_updates: int,
     *,
+    target_every: int | None = None,
+    updates_before: int = 0,
     device: torch.device | str | None = None,
     autocast: torch.dtype | None = None,
     timing: dict[str, float] | None = None,
     max_rows: int = 32768,
     target_rows: int = 2048,
 ) -> dict[str, float]:
-    """``num_updates`` gradient steps on batches from ``buffer``, then one target update (``loss.polyak``).
+    """``num_updates`` gradient steps on batches from ``buffer``, with target updates (``loss.polyak``):
+    one after the last step (``target_every=None``), or one after every step whose count since the run's
+    start (``updates_before`` + its place in this call) is a multiple of ``target_every``.
 
     ``buffer``: a :class:`~torchrl_demo.data.DemoMixReplayBuffer` (agent rows, then demo rows flagged
     ``is_demo``, in every batch) or a plain replay buffer (batches of its own ``batch_size``: the demo
@@ -166,7 +170,8 @@ def update(
       normalisers do not change during the steps (the target update comes after the last one), so
       each step gets the targets it would compute itself (to float32 rounding of the larger
       matrix products); how large a pass pays: docs/performance.md, "The fast loop: what was
-      measured and changed".
+      measured and changed". With ``target_every`` the steps between two target updates are such a
+      stretch each.
 
     Args:
         loss: the :class:`~torchrl_demo.objectives.GoalDDPGLoss`.
@@ -175,6 +180,9 @@ def update(
         num_updates: gradient steps (>= 0).
 
     Keyword Args:
+        target_every: gradient steps per target update (>= 1), counted over calls with
+            ``updates_before``; None: one target update at the end of the call.
+        updates_before: gradient steps of the run before this call (read with ``target_every``).
         device: where the networks are (the batches are moved there, from pinned memory for CUDA);
             None: the buffers' device.
         autocast: e.g. ``torch.bfloat16``: the steps' forward passes under ``torch.autocast`` of
@@ -189,10 +197,49 @@ def update(
     """
     if num_updates < 0:
         raise ValueError(f"update: num_updates must be >= 0, got {num_updates}.")
-    rows = buffer.rows if isinstance(buffer, DemoMixReplayBuffer) else buffer.batch_size
-    per_call = max(1, max_rows // max(rows, 1))
+    if target_every is not None and target_every < 1:
+        raise ValueError(f"update: target_every must be >= 1 or None, got {target_every}.")
     totals: dict[str, float] = {}
     clock = {"replay_sampling": 0.0, "update_math": 0.0, "target_update": 0.0}
+    if target_every is None:
+        stretches = [(num_updates, True)]  # (steps, then a target update)
+    else:
+        cuts = list(range(target_every - updates_before % target_every, num_updates + 1, target_every))
+        bounds = [0, *cuts]
+        stretches = [(b - a, True) for a, b in zip(bounds, bounds[1:])]
+        if bounds[-1] < num_updates:
+            stretches.append((num_updates - bounds[-1], False))
+    for steps, then_target in stretches:
+        _steps(
+            loss,
+            optim,
+            buffer,
+            steps,
+            device=device,
+            autocast=autocast,
+            max_rows=max_rows,
+            target_rows=target_rows,
+            totals=totals,
+            clock=clock,
+        )
+        if then_target:
+            t3 = perf_counter()
+            loss.update_targets()
+            clock["target_update"] += perf_counter() - t3
+    if timing is not None:
+        for key, value in clock.items():
+            timing[key] = timing.get(key, 0.0) + value
+    # one device->host transfer at the end instead of one per term and step
+    return {key: float(value) / max(num_updates, 1) for key, value in totals.items()}
+
+
+def _steps(
+    loss, optim, buffer, num_updates: int, *, device, autocast, max_rows: int, target_rows: int, totals: dict, clock: dict
+) -> None:
+    """``num_updates`` gradient steps of :func:`update` with fixed target networks, their terms summed into
+    ``totals`` and their seconds into ``clock``."""
+    rows = buffer.rows if isinstance(buffer, DemoMixReplayBuffer) else buffer.batch_size
+    per_call = max(1, max_rows // max(rows, 1))
     device_type = torch.device(device).type if device is not None else "cpu"
     pin = device_type == "cuda"  # host-to-device copies from page-locked memory, asynchronous
     done = 0
@@ -204,7 +251,7 @@ def update(
             batches = (batches.pin_memory() if pin else batches).to(device, non_blocking=True)
         t1 = perf_counter()
         if loss.uses_critic:
-            # fixed target networks and normalisers within the cycle: the targets of many steps per pass
+            # fixed target networks and normalisers between target updates: the targets of many steps per pass
             flat = batches.reshape(-1)
             with torch.autocast(device_type, dtype=autocast, enabled=autocast is not None):
                 targets = [loss.value_target(flat[i : i + target_rows]) for i in range(0, flat.shape[0], target_rows)]
@@ -223,14 +270,6 @@ def update(
         clock["replay_sampling"] += t1 - t0
         clock["update_math"] += t2 - t1
         done += n
-    t3 = perf_counter()
-    loss.update_targets()
-    clock["target_update"] += perf_counter() - t3
-    if timing is not None:
-        for key, value in clock.items():
-            timing[key] = timing.get(key, 0.0) + value
-    # one device->host transfer at the end instead of one per term and step
-    return {key: float(value) / max(num_updates, 1) for key, value in totals.items()}
 
 
 def sample_batches(buffer: ReplayBuffer | DemoMixReplayBuffer, num_batches: int, *, keys: list | None = None) -> TensorDictBase:
