@@ -26,7 +26,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 
 import envs  # noqa: F401  (registers the stacking tasks FetchStack{N}[Step]-v0)
 from demos.collect import main as collect_demos
-from recipes.config import Config, input_error
+from recipes.config import Config, actor_kind, input_error
 from recipes.resume import read_resume_state
 from torchrl_demo.collectors import check_ray_address, make_ray_collector, worker_env_fns, worker_explore_seeds
 from torchrl_demo.data import DemoMixReplayBuffer, HERSampler, PackedTensorStorage
@@ -42,6 +42,7 @@ from torchrl_demo.envs import (
 from torchrl_demo.envs.fetch import _stack_spec
 from torchrl_demo.envs.stack_layout import same_world
 from torchrl_demo.modules import GoalExploration, make_actor_critic
+from torchrl_demo.modules.attention import ATTENTION_HIDDEN, ATTENTION_QUERY_HIDDEN
 from torchrl_demo.objectives import GoalDDPGLoss, value_bounds
 from torchrl_demo.trainers import (
     DDPGOptimizers,
@@ -76,14 +77,6 @@ class Components:
     """The saved ``extra`` of the run ``--log.resume`` continues (epoch, env steps, best, config...)."""
 
 
-def actor_kind(task: str, actor: str | None) -> str:
-    """The actor network of a run: ``agent.actor``, or by default (None) the paper's choice, the
-    attention network for stacking 4 or more blocks and an MLP otherwise."""
-    if actor is not None:
-        return actor
-    return "attention" if task in STACK_TASKS and parse_stack_task(task)[0] >= 4 else "mlp"
-
-
 def make_networks(
     env: EnvBase,
     *,
@@ -94,6 +87,8 @@ def make_networks(
     actor: str | None = None,
     critics: int = 1,
     critic_layer_norm: bool = False,
+    attention_query_hidden=ATTENTION_QUERY_HIDDEN,
+    attention_hidden=ATTENTION_HIDDEN,
 ):
     """``(policy, actor, critic)`` sized from ``env``'s specs (observation, goal, action bounds), with the
     actor network :func:`actor_kind` gives for ``task``."""
@@ -111,6 +106,8 @@ def make_networks(
         n_blocks=parse_stack_task(task)[0] if kind == "attention" else None,
         critics=critics,
         critic_layer_norm=critic_layer_norm,
+        attention_query_hidden=attention_query_hidden,
+        attention_hidden=attention_hidden,
     )
 
 
@@ -186,6 +183,8 @@ def build(cfg: Config, segment: int = 0) -> Components:
         actor=cfg.agent.actor,
         critics=cfg.agent.critics,
         critic_layer_norm=cfg.agent.critic_layer_norm,
+        attention_query_hidden=cfg.agent.attention_query_hidden,
+        attention_hidden=cfg.agent.attention_hidden,
     )
     policy.to(cfg.train.device)  # the actor and critic share the normalisers; the critic is moved with the loss
     action_spec = env.action_spec_unbatched

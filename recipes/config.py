@@ -14,6 +14,7 @@ import torch
 
 from torchrl_demo.envs.fetch import FETCH_TASKS, max_episode_steps
 from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
+from torchrl_demo.modules.attention import ATTENTION_HIDDEN, ATTENTION_QUERY_HIDDEN
 
 TASK_IDS = (*FETCH_TASKS, *STACK_TASKS)
 
@@ -124,8 +125,12 @@ class AgentConfig:
     runs/<run_id>/best.pt (the paper's "BC+HER"); None: random initialisation."""
     actor: Literal["mlp", "attention"] | None = None
     """Actor network: mlp (agent.hidden) or the paper's attention over (block, goal) slots, for stacking
-    tasks (3x128 query head, 5x256 after; torchrl_demo.modules.attention); None: attention for stacking
-    with 4 or more blocks (the paper), mlp otherwise. The critic is always an mlp."""
+    tasks (agent.attention_query_hidden, agent.attention_hidden; torchrl_demo.modules.attention); None:
+    attention for stacking with 4 or more blocks (the paper), mlp otherwise. The critic is always an mlp."""
+    attention_query_hidden: tuple[int, ...] = ATTENTION_QUERY_HIDDEN
+    """Hidden widths of the attention actor's query network (the paper's "3 layer network with 128 hidden units")."""
+    attention_hidden: tuple[int, ...] = ATTENTION_HIDDEN
+    """Hidden widths of the attention actor's network after the attention (the paper's "5 layer network with 256")."""
 
 
 @dataclass
@@ -401,6 +406,8 @@ RANGES: dict[str, Range] = {
     "env.max_episode_steps": _COUNT,
     "her.k": _COUNT0,  # 0: no relabelling
     "agent.hidden": _COUNT,  # each width; () is a linear network
+    "agent.attention_query_hidden": _COUNT,
+    "agent.attention_hidden": _COUNT,
     "agent.gamma": Range(0, 1, open_low=True, open_high=True),
     "agent.polyak": _PROB,
     "agent.target_every": _COUNT,
@@ -471,6 +478,51 @@ def _type_problem(value, annotation) -> str | None:
         raise TypeError(f"config_problems: no check for fields of type {annotation!r}; add one.")
     ok, why = checks[annotation]
     return None if ok(value) else why
+
+
+def actor_kind(task: str, actor: str | None) -> str:
+    """The actor network of a run: ``agent.actor``, or by default (None) the paper's choice, the
+    attention network for stacking 4 or more blocks and an MLP otherwise."""
+    if actor is not None:
+        return actor
+    return "attention" if task in STACK_TASKS and parse_stack_task(task)[0] >= 4 else "mlp"
+
+
+# Options of the critic: a run without one (plain BC, agent.lambda_rl 0 without the Q-filter) never reads them.
+_CRITIC_OPTIONS = ("agent.critics", "agent.critic_layer_norm", "agent.critic_lr", "agent.critic_weight_decay")
+
+
+def flags_without_effect(cfg: Config, given) -> list[str]:
+    """One line per flag in ``given`` (``"agent.hidden"``, ... as passed on the command line) that cannot
+    change the run ``cfg`` describes: a run would silently ignore it."""
+    agent, given = cfg.agent, set(given)
+    kind = actor_kind(cfg.env.task, agent.actor)
+    uses_critic = agent.lambda_rl > 0 or (agent.lambda_bc != 0 and agent.q_filter)
+    problems = []
+    if "agent.hidden" in given and kind == "attention" and not uses_critic:
+        problems.append(
+            f"{flag('agent.hidden')}: sizes the MLPs, and this run has an attention actor "
+            f"({flag('agent.attention_query_hidden')}, {flag('agent.attention_hidden')}) and no critic"
+        )
+    for key in ("agent.attention_query_hidden", "agent.attention_hidden"):
+        if key in given and kind != "attention":
+            problems.append(f"{flag(key)}: sizes the attention actor; this run's actor is an mlp ({flag('agent.hidden')})")
+    for key in _CRITIC_OPTIONS:
+        if key in given and not uses_critic:
+            problems.append(f"{flag(key)}: an option of the critic; this run trains none (plain BC)")
+    return problems
+
+
+def given_flags(args: list[str]) -> list[str]:
+    """The options named in command-line ``args``: ``--agent.hidden 64`` and ``--agent.hidden=64`` give
+    ``agent.hidden``; ``--agent.no-q-filter`` gives ``agent.q_filter``."""
+    out = []
+    for a in args:
+        if a.startswith("--") and "." in a:
+            section, _, name = a[2:].split("=", 1)[0].partition(".")
+            name = name.removeprefix("no-").replace("-", "_")
+            out.append(f"{section}.{name}")
+    return out
 
 
 def config_problems(cfg: Config) -> list[str]:

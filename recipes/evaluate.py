@@ -43,6 +43,7 @@ import torch
 import tyro
 
 from recipes.build import flush_denormals, make_networks
+from recipes.resume import ADDED_OPTIONS
 from recipes.stats import wilson_interval
 from torchrl_demo.data import load_demo_set
 from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
@@ -77,6 +78,11 @@ def _load(path: Path, num_envs: int, parallel: bool, seeds) -> tuple:
             actor=config.get("agent.actor"),
             critics=config.get("agent.critics", 1),
             critic_layer_norm=config.get("agent.critic_layer_norm", False),
+            # a checkpoint saved before the attention sizes were options has the sizes of the time
+            attention_query_hidden=tuple(
+                config.get("agent.attention_query_hidden", ADDED_OPTIONS["agent.attention_query_hidden"])
+            ),
+            attention_hidden=tuple(config.get("agent.attention_hidden", ADDED_OPTIONS["agent.attention_hidden"])),
         )
         loss = GoalDDPGLoss(actor, critic)
         try:

@@ -9,9 +9,10 @@ paper's network and batch sizes, and its L2.
 
 Stacking presets ``stack{N}-{method}`` (N = 2..6, the paper's Table 1) run ``FetchStack{N}-v0``
 (``--env.reward step``: ``FetchStack{N}Step-v0``) with episodes of ``50 * (N - 1)`` steps and the same
-sizes as the Fetch presets (3x256, batch 256 + 128 demo rows, not the paper's 4x256 and 1024 + 128: an
-update at batch 1152 costs 3-5x one at 384 on the project's 2-core CPUs, docs/differences.md); the
-actor is the paper's attention network for N >= 4 (``--agent.actor``).
+sizes as the Fetch presets (3x256, batch 256 + 128 demo rows, not the paper's 1024 + 128: an update
+at batch 1152 costs 3-5x one at 384 on the project's 2-core CPUs, docs/differences.md); for N >= 4 the
+actor is the paper's attention network (``--agent.actor``) and the critic its "larger network"
+(:data:`LARGER_NETWORK`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import dataclasses
 
 from recipes.config import TASKS, AgentConfig, Config, EnvConfig, ExploreConfig, LogConfig, TrainConfig, default_demo_path
 from torchrl_demo.envs.fetch import max_episode_steps
-from torchrl_demo.envs.stack_layout import stack_task_id
+from torchrl_demo.envs.stack_layout import STACK_TASKS, parse_stack_task, stack_task_id
 
 # the stacking tasks of the paper's table (Stack1 starts solved: g_A is block A's start)
 STACK_SIZES = range(2, 7)
@@ -41,8 +42,16 @@ def her(task: str) -> Config:
     --train.precision float32`` is the synchronous float32 loop)."""
     return Config(
         env=EnvConfig(task=task, num_envs=2, max_episode_steps=max_episode_steps(task)),
+        agent=AgentConfig(hidden=LARGER_NETWORK) if task in STACK_TASKS and parse_stack_task(task)[0] >= 4 else AgentConfig(),
         train=TrainConfig(collector="async", precision="auto"),
     )
+
+
+# "For stacking 4 blocks or more, we use an attention mechanism for the actor and a larger network": the
+# critic (and an mlp actor, --agent.actor mlp) of N >= 4 blocks has 4 x 256 hidden layers, one more than the
+# "4 layer networks with 256 hidden units" of the other tasks: the paper names no other size, and this is
+# the size of its attention actor's network after the attention ("a 5 layer network with 256 hidden units").
+LARGER_NETWORK = (256, 256, 256, 256)
 
 
 # Nair et al. (2018), Training Details: "we sample random actions uniformly within the action space with
@@ -61,8 +70,8 @@ def ours(task: str, base: Config | None = None) -> Config:
     updates), actor loss 1e-3 * RL + (1/N_D) * Q-filtered BC, the paper's exploration (uniform +-10 % noise,
     random actions with p = 0.1); not its L2 5e-3 (measured to stop learning, see PAPER_WEIGHT_DECAY;
     ``--agent.weight-decay 5e-3`` puts it back; ``ours-paper`` has it). Network and batch sizes
-    are baselines' single-worker ones (3x256 hidden, i.e. 4 weight layers, the reading of the authors'
-    baselines fork; N = 256): N = 1024 halves the loop's speed here (``ours-paper``: 4x256 hidden and
+    are baselines' single-worker ones (3x256 hidden, i.e. the paper's "4 layer networks" read as 4 weight
+    layers, as the authors' baselines fork; N = 256): N = 1024 halves the loop's speed here (``ours-paper``:
     N = 1024; docs/differences.md item 6). The demo set is made if missing."""
     cfg = base or her(task)
     return _with(
@@ -132,11 +141,12 @@ def bc_her(task: str) -> Config:
 
 
 def paper(task: str) -> Config:
-    """DDPG+HER with Nair et al. (2018)'s Training Details: 4x256, batch N=1024, uniform +-10% noise,
-    random actions with p=0.1, L2 regularisation 5e-3, Adam 1e-3, gamma 0.98."""
+    """DDPG+HER with Nair et al. (2018)'s Training Details: batch N=1024, uniform +-10% noise, random actions
+    with p=0.1, L2 regularisation 5e-3, Adam 1e-3, gamma 0.98; its "4 layer networks with 256 hidden units"
+    are 3x256 hidden and the output, as in every preset (N-layer networks are N weight layers)."""
     return Config(
         env=EnvConfig(task=task, num_envs=2, max_episode_steps=max_episode_steps(task)),
-        agent=AgentConfig(hidden=(256, 256, 256, 256), weight_decay=PAPER_WEIGHT_DECAY),
+        agent=AgentConfig(weight_decay=PAPER_WEIGHT_DECAY),
         explore=ExploreConfig(**PAPER_EXPLORATION),
         train=TrainConfig(batch_size=1024, collector="async", precision="auto"),
         log=LogConfig(method="paper"),
@@ -165,8 +175,8 @@ _DOCS = {
     "no-bc": "ablation No BC: demo rows replayed, no BC loss",
     "no-qfilter": "ablation No Q-Filter: BC on every demo row",
     "no-her": "ablation No HER: ours without hindsight relabelling",
-    "paper": "DDPG+HER with the paper's hyperparameters (4x256, batch 1024)",
-    "ours-paper": "the paper's method with its hyperparameters (4x256, batch 1024 + 128 demo rows)",
+    "paper": "DDPG+HER with the paper's hyperparameters (batch 1024, L2 5e-3)",
+    "ours-paper": "the paper's method with its hyperparameters (batch 1024 + 128 demo rows, L2 5e-3)",
     "ours-resets": "the paper's Ours, Resets: ours + half of the training episodes start from a demo state",
     "ours-reverse": "ours-resets whose demo starts follow a reverse curriculum (an extension of the paper)",
     "ours-baselines": "the paper's method with baselines' exploration (Gaussian 0.2, p=0.3)",

@@ -22,6 +22,8 @@ ADDED_OPTIONS = {
     "agent.q_filter_margin": 0.0,
     "agent.q_filter_return": False,
     "agent.target_every": None,
+    "agent.attention_query_hidden": (128, 128, 128),
+    "agent.attention_hidden": (256, 256, 256, 256, 256),
     "explore.random_eps_end": None,
     "explore.anneal_steps": 0,
     "demo.curriculum": "uniform",
@@ -82,4 +84,10 @@ def saved_config(args: list[str]) -> Config:
     run_id, out_dir = value("--log.resume"), value("--log.out-dir", LogConfig.out_dir)
     with input_error("log.resume", run_id):
         state = find_training_state(Path(out_dir) / run_id, with_buffer=False)
-        return unflatten(read_checkpoint(state / "checkpoint.pt")["extra"]["config"])
+        return saved_run_config(read_checkpoint(state / "checkpoint.pt")["extra"]["config"])
+
+
+def saved_run_config(saved: dict) -> Config:
+    """The :class:`Config` a saved run's flat config describes; an option it lacks has the value the run ran
+    with (:data:`ADDED_OPTIONS`), not today's default."""
+    return unflatten({**ADDED_OPTIONS, **saved})

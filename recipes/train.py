@@ -26,7 +26,7 @@ import tqdm
 import tyro
 
 from recipes.build import Components, build, resolve_precision, shutdown_collector
-from recipes.config import Config, ConfigError, flatten
+from recipes.config import Config, ConfigError, flags_without_effect, flatten, given_flags
 from recipes.presets import presets
 from recipes.records import EpochStats, epoch_metrics, metrics_step, open_run, with_other
 from recipes.resume import saved_config, saved_epoch
@@ -265,6 +265,9 @@ def cli(args: list[str] | None = None) -> Config:
         else:
             cfg = tyro.extras.overridable_config_cli(table, args=args, description=__doc__, prog=PROG)
         cfg.validate()
+        unused = flags_without_effect(cfg, given_flags(args))
+        if unused:
+            raise ConfigError("flags without effect", problems=unused)
     except ConfigError as err:
         exit_with(err)
     return cfg

@@ -45,9 +45,9 @@ def test_invariant_to_permuting_blocks_with_their_goals(n_blocks):
 def test_paper_sizes_and_bad_input():
     net = BlockAttentionNet(5, 4)
     widths = [m.out_features for m in net.query if isinstance(m, torch.nn.Linear)]
-    assert widths == [128, 128, 128, 1]  # 3 x 128, one shared head
+    assert widths == [128, 128, 1]  # a 3-layer network of 128, one shared head
     widths = [m.out_features for m in net.policy if isinstance(m, torch.nn.Linear)]
-    assert widths == [256] * 5 + [4]
+    assert widths == [256] * 4 + [4]  # a 5-layer network of 256
     with pytest.raises(ValueError, match=r"expected 100 input entries \(observation 85 \+ goal 15\), got 170"):
         net(torch.zeros(2, 170))
     with pytest.raises(ValueError, match="n_blocks must be an int in 1..6"):

@@ -91,7 +91,8 @@ def test_runs_saved_before_the_loop_options_resume_as_they_ran():
     from recipes.resume import ADDED_OPTIONS
     from recipes.resume import check_resumable as _check_resumable
 
-    given = flatten(Config())
+    given = {**flatten(Config()), "agent.target_every": None}  # as the run ran (the other loop options: below)
+    given.update({k: ADDED_OPTIONS[k] for k in ("agent.attention_query_hidden", "agent.attention_hidden")})
     old = {k: v for k, v in given.items() if k not in ADDED_OPTIONS}
     _check_resumable(old, given)  # sync, float32, cpu: as it ran
     _check_resumable(old, {**given, "train.collector": "async"})  # how it is collected may change

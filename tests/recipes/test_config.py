@@ -195,6 +195,64 @@ def test_cli_rejects_bad_values_naming_the_flag(capsys, tmp_path):
     assert cli(["reach-her", "--explore.random-eps", "1"]).explore.random_eps == 1.0
 
 
+@pytest.mark.parametrize(
+    ("args", "problem"),
+    [
+        # a BC run of an attention actor has no mlp at all
+        (["stack4-bc", "--agent.hidden", "64", "64"], "--agent.hidden: sizes the MLPs, and this run has an attention actor"),
+        (
+            ["push-ours", "--agent.attention-hidden", "64"],
+            "--agent.attention-hidden: sizes the attention actor; this run's actor is an mlp",
+        ),
+        (["stack3-ours", "--agent.attention-query-hidden=32"], "--agent.attention-query-hidden: sizes the attention actor"),
+        (["push-bc", "--agent.critics", "2"], "--agent.critics: an option of the critic; this run trains none"),
+        (["push-bc", "--agent.critic-layer-norm"], "--agent.critic-layer-norm: an option of the critic"),
+    ],
+)
+def test_cli_refuses_flags_that_cannot_affect_the_run(capsys, args, problem):
+    from recipes.train import cli
+
+    with pytest.raises(SystemExit) as exit_:
+        cli(args)
+    assert exit_.value.code == 2 and problem in capsys.readouterr().err
+
+
+def test_the_same_flags_are_accepted_where_they_act():
+    from recipes.train import cli
+
+    assert cli(["stack4-ours", "--agent.hidden", "64", "64"]).agent.hidden == (64, 64)  # the critic's
+    assert cli(["stack3-ours", "--agent.actor", "attention", "--agent.attention-hidden", "64"]).agent.attention_hidden == (64,)
+    assert cli(["stack4-bc", "--agent.attention-query-hidden", "32"]).agent.attention_query_hidden == (32,)
+    assert cli(["push-bc", "--agent.hidden", "64"]).agent.hidden == (64,)  # a BC run's mlp actor
+    assert cli(["push-ours", "--agent.critics", "2"]).agent.critics == 2
+
+
+def test_stacking_with_4_blocks_or_more_has_the_larger_critic():
+    from recipes.build import actor_kind
+    from recipes.presets import LARGER_NETWORK, presets
+
+    table = presets()
+    for n in range(2, 7):
+        cfg = table[f"stack{n}-ours"][1]
+        assert cfg.agent.hidden == (LARGER_NETWORK if n >= 4 else (256, 256, 256))
+        assert actor_kind(cfg.env.task, cfg.agent.actor) == ("attention" if n >= 4 else "mlp")
+    assert len(LARGER_NETWORK) == 4 and table["push-ours"][1].agent.hidden == (256, 256, 256)
+
+
+def test_a_saved_run_lacking_an_option_gets_the_value_it_ran_with():
+    from recipes.config import flatten
+    from recipes.resume import ADDED_OPTIONS, check_resumable, saved_run_config
+
+    old = {k: v for k, v in flatten(Config()).items() if k not in ("agent.target_every", "agent.attention_hidden")}
+    cfg = saved_run_config(old)
+    assert cfg.agent.target_every is None and cfg.agent.attention_hidden == (256,) * 5  # not today's 40 and 4 x 256
+    assert cfg.agent.attention_query_hidden == Config().agent.attention_query_hidden  # saved: kept
+    check_resumable(old, flatten(cfg))  # `--log.resume RUN_ID` alone resumes it as it ran
+    with pytest.raises(ValueError, match="agent.target_every: saved None, given 40"):
+        check_resumable(old, flatten(Config()))
+    assert ADDED_OPTIONS["agent.target_every"] is None
+
+
 @pytest.mark.mujoco
 def test_main_validates_before_building_anything(tmp_path, monkeypatch):
     import recipes.build

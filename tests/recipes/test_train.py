@@ -359,7 +359,7 @@ def stacking(store):
     cfg = _with(
         custom_config(store),
         env={"task": "FetchStack2-v0", "reward": "step", "num_envs": 2},
-        agent={"actor": "attention", "clip_target": True},
+        agent={"actor": "attention", "clip_target": True, "attention_query_hidden": (16,), "attention_hidden": (24, 8)},
         demo={"path": str(store / "stack2_demos"), "reset_prob": 0.5},
         train={"episodes_per_env": 1, "updates_per_step": 0.03},
     )
@@ -625,6 +625,21 @@ EFFECTS: dict[str, tuple[str, Callable[[Result, Callable[[str], Result]], bool]]
             type(r.c.loss.actor.net).__name__ == "BlockAttentionNet"
             and r.c.loss.actor.net.n_blocks == 2
             and type(r.c.loss.target_actor.net).__name__ == "BlockAttentionNet"
+        ),
+    ),
+    "agent.attention_query_hidden": (
+        "stacking",
+        lambda r, get: (
+            _linear_widths(r.c.loss.actor.net.query) == [*r.cfg.agent.attention_query_hidden, 1]
+            and _linear_widths(r.c.loss.target_actor.net.query) == [*r.cfg.agent.attention_query_hidden, 1]
+        ),
+    ),
+    "agent.attention_hidden": (
+        "stacking",
+        lambda r, get: (
+            _linear_widths(r.c.loss.actor.net.policy) == [*r.cfg.agent.attention_hidden, 4]
+            # the critic stays an mlp of agent.hidden
+            and _linear_widths(r.c.loss.critic.net) == [*r.cfg.agent.hidden, 1]
         ),
     ),
     "explore.noise": ("built", lambda r, get: r.c.explore_policy.module[1].noise == r.cfg.explore.noise),
@@ -960,7 +975,7 @@ def test_init_actor_must_match_the_actor(store, offline):
 
 def test_cli_presets_and_overrides():
     cfg = cli(["push-paper", "--train.batch-size", "512", "--her.k", "2"])
-    assert cfg.env.task == "FetchPush-v4" and cfg.agent.hidden == (256, 256, 256, 256)
+    assert cfg.env.task == "FetchPush-v4" and cfg.agent.weight_decay == 5e-3
     assert cfg.train.batch_size == 512 and cfg.her.k == 2.0 and cfg.explore.noise == "uniform"
     assert set(presets()) >= {
         "reach-her",

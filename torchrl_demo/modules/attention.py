@@ -3,15 +3,16 @@
 The paper, in one sentence: "The attention mechanism uses a 3 layer network with 128 hidden
 units per layer to query the states and goals with one shared head. Once a state and goal is
 extracted, we use a 5 layer network with 256 hidden units per layer after the attention
-mechanism." Our reading (documented in docs/differences.md):
+mechanism." Our reading (documented in docs/differences.md), with "an N layer network" read as N weight
+layers, as for the MLPs ("4 layer networks with 256 hidden units": 3 x 256 hidden, then the output):
 
 * a *slot* per block: its normalised state (15 entries of the stacking observation layout,
   :mod:`torchrl_demo.envs.stack_layout`) concatenated with its normalised goal (3 entries);
-* the *query network* (3 x 128, ReLU, one scalar output: one shared head) scores each slot given
+* the *query network* (2 x 128 hidden, ReLU, one scalar output: 3 layers, one shared head) scores each slot given
   the gripper state, ``e_i = q([gripper, slot_i])``, the same network for every slot;
 * ``w = softmax_i(e_i)``: the attention over blocks; the *extracted* state and goal is the
   weighted sum of the slots, ``sum_i w_i slot_i`` (18 entries: "a state and goal is extracted");
-* the *policy network* (5 x 256, ReLU) maps ``[gripper, extracted]`` to the action's
+* the *policy network* (4 x 256 hidden, ReLU, then the output: 5 layers) maps ``[gripper, extracted]`` to the action's
   pre-activation; :class:`~torchrl_demo.modules.GoalActor` adds ``tanh`` and the action scale.
 
 So the actor is invariant to permuting the blocks' slots together with their goals (the query is
@@ -30,9 +31,12 @@ from torch import nn
 from torchrl_demo.envs.stack_layout import STACK_BLOCK_DIM, STACK_GRIPPER_DIM, stack_obs_dim
 from torchrl_demo.modules.mlp import mlp
 
-__all__ = ["BlockAttentionNet"]
+__all__ = ["ATTENTION_HIDDEN", "ATTENTION_QUERY_HIDDEN", "BlockAttentionNet"]
 
 GOAL_DIM_PER_BLOCK = 3
+# the paper's "3 layer network with 128 hidden units" and "5 layer network with 256 hidden units"
+ATTENTION_QUERY_HIDDEN = (128, 128)
+ATTENTION_HIDDEN = (256, 256, 256, 256)
 
 
 class BlockAttentionNet(nn.Module):
@@ -44,8 +48,8 @@ class BlockAttentionNet(nn.Module):
         action_dim: output size.
 
     Keyword Args:
-        query_hidden: hidden widths of the query network (the paper: 3 x 128).
-        hidden: hidden widths of the policy network after the attention (the paper: 5 x 256).
+        query_hidden: hidden widths of the query network (the paper's 3 layers: 2 x 128).
+        hidden: hidden widths of the policy network after the attention (the paper's 5 layers: 4 x 256).
 
     Examples:
         >>> import torch
@@ -61,8 +65,8 @@ class BlockAttentionNet(nn.Module):
         n_blocks: int,
         action_dim: int,
         *,
-        query_hidden: Sequence[int] = (128, 128, 128),
-        hidden: Sequence[int] = (256, 256, 256, 256, 256),
+        query_hidden: Sequence[int] = ATTENTION_QUERY_HIDDEN,
+        hidden: Sequence[int] = ATTENTION_HIDDEN,
     ):
         super().__init__()
         self.obs_dim = stack_obs_dim(n_blocks)  # validates n_blocks

@@ -9,7 +9,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_demo.modules.attention import BlockAttentionNet
+from torchrl_demo.modules.attention import ATTENTION_HIDDEN, ATTENTION_QUERY_HIDDEN, BlockAttentionNet
 from torchrl_demo.modules.mlp import mlp
 from torchrl_demo.modules.normalizer import RunningNormalizer
 
@@ -152,6 +152,8 @@ def make_actor_critic(
     n_blocks: int | None = None,
     critics: int = 1,
     critic_layer_norm: bool = False,
+    attention_query_hidden: Sequence[int] = ATTENTION_QUERY_HIDDEN,
+    attention_hidden: Sequence[int] = ATTENTION_HIDDEN,
     observation_key: str = "observation",
     goal_key: str = "desired_goal",
     action_key: str = "action",
@@ -175,6 +177,8 @@ def make_actor_critic(
         n_blocks: the stacking task's block count (``actor="attention"`` only).
         critics: 1, or 2 for a :class:`QEnsemble` of two MLPs (clipped double Q, as TD3).
         critic_layer_norm: LayerNorm in the critic's hidden layers (:func:`mlp`).
+        attention_query_hidden, attention_hidden: the attention actor's query and policy networks'
+            hidden widths (``actor="attention"`` only; :class:`BlockAttentionNet`).
         observation_key, goal_key, action_key: the keys of ``policy``.
 
     Returns:
@@ -192,7 +196,7 @@ def make_actor_critic(
     elif actor == "attention":
         if n_blocks is None:
             raise ValueError("make_actor_critic: actor='attention' needs n_blocks (the stacking task's block count).")
-        actor_net = BlockAttentionNet(n_blocks, action_dim)
+        actor_net = BlockAttentionNet(n_blocks, action_dim, query_hidden=attention_query_hidden, hidden=attention_hidden)
         if actor_net.in_dim != obs_dim + goal_dim:
             raise ValueError(
                 f"make_actor_critic: a {n_blocks}-block attention actor reads {actor_net.in_dim} entries, the env "
