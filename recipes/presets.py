@@ -122,6 +122,18 @@ def ours_reverse(task: str) -> Config:
     return _with(ours_resets(task), demo={"curriculum": "reverse", "curriculum_demos": 20}, log={"method": "ours_reverse"})
 
 
+def ours_twin(task: str) -> Config:
+    """Ours with clipped double Q (an extension of the paper, as TD3): two critics, their minimum in the TD
+    target, in the actor's Q(s, pi(s)) and on both sides of the Q-filter (--agent.critics 2; docs/results.md
+    has what it changes)."""
+    return _with(ours(task), agent={"critics": 2}, log={"method": "ours_twin"})
+
+
+def ours_resets_twin(task: str) -> Config:
+    """ "Ours, Resets" with clipped double Q (:func:`ours_twin`)."""
+    return _with(ours_resets(task), agent={"critics": 2}, log={"method": "ours_resets_twin"})
+
+
 def bc(task: str) -> Config:
     """ "BC": supervised regression of the demo actions (mean squared error, original goals), offline:
     no env steps; 20 epochs of 10 cycles of 40 updates on batches of 128 demo rows, evaluated per epoch."""
@@ -165,6 +177,8 @@ METHODS = {
     "ours-paper": lambda task: _with(ours(task, paper(task)), log={"method": "ours_paper"}),
     "ours-resets": ours_resets,
     "ours-reverse": ours_reverse,
+    "ours-twin": ours_twin,
+    "ours-resets-twin": ours_resets_twin,
     "ours-baselines": ours_baselines,
 }
 _DOCS = {
@@ -179,10 +193,24 @@ _DOCS = {
     "ours-paper": "the paper's method with its hyperparameters (batch 1024 + 128 demo rows, L2 5e-3)",
     "ours-resets": "the paper's Ours, Resets: ours + half of the training episodes start from a demo state",
     "ours-reverse": "ours-resets whose demo starts follow a reverse curriculum (an extension of the paper)",
+    "ours-twin": "ours with clipped double Q, two critics as TD3 (an extension of the paper)",
+    "ours-resets-twin": "ours-resets with clipped double Q (an extension of the paper)",
     "ours-baselines": "the paper's method with baselines' exploration (Gaussian 0.2, p=0.3)",
 }
 # The paper's stacking comparison (Table 1, Fig. 6-7).
-STACK_METHODS = ("her", "ours", "ours-resets", "bc", "bc-her", "no-bc", "no-qfilter", "no-her", "ours-reverse")
+STACK_METHODS = (
+    "her",
+    "ours",
+    "ours-resets",
+    "bc",
+    "bc-her",
+    "no-bc",
+    "no-qfilter",
+    "no-her",
+    "ours-reverse",
+    "ours-twin",
+    "ours-resets-twin",
+)
 
 
 def reach_ci() -> Config:

@@ -889,6 +889,8 @@ def test_method_presets_differ_only_where_the_paper_says():
             "demo.curriculum_demos": 20,
             "log.method": "ours_reverse",
         },
+        "ours-twin": {"agent.critics": 2, "log.method": "ours_twin"},
+        "ours-resets-twin": {"demo.reset_prob": 0.5, "agent.critics": 2, "log.method": "ours_resets_twin"},
         "ours-baselines": {
             "explore.noise": "gaussian",
             "explore.noise_scale": 0.2,
@@ -932,6 +934,8 @@ def test_method_presets_differ_only_where_the_paper_says():
         "ours-resets",
         "ours-baselines",
         "ours-reverse",
+        "ours-twin",
+        "ours-resets-twin",
     }
     # ours-baselines explores as her does
     base = flatten(cli(["pick-and-place-ours-baselines"]))
