@@ -920,7 +920,8 @@ def test_method_presets_differ_only_where_the_paper_says():
         "agent.init_actor": __file__,
     }
     paper = flatten(cli(["pick-and-place-ours-paper"]))
-    assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == ours["agent.hidden"] and paper["agent.lambda_bc"] is None
+    assert paper["train.batch_size"] == 1024 and paper["agent.hidden"] == ours["agent.hidden"]
+    assert paper["agent.lambda_bc"] is None
     assert set(METHODS) == {
         "her",
         "ours",
