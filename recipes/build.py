@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector, MultiAsyncCollector
 from torchrl.data import TensorDictReplayBuffer
@@ -75,6 +76,9 @@ class Components:
     batches: saved with the run, and what a resumed run's collector starts from."""
     resumed: dict | None = None
     """The saved ``extra`` of the run ``--log.resume`` continues (epoch, env steps, best, config...)."""
+    workers_policy: TensorDictSequential | None = None
+    """A learner off the CPU with the async or Ray collector: the CPU copy of ``explore_policy`` whose
+    weights the collector's workers get (:func:`refresh_workers_policy`); None: they get ``explore_policy``'s."""
 
 
 def make_networks(
@@ -267,9 +271,10 @@ def build(cfg: Config, segment: int = 0) -> Components:
         if cfg.train.collect
         else demos
     )
-    collector = None
+    collector = workers_policy = None
     if cfg.train.collect:  # last: its workers start with everything above loaded
-        collector = make_collector(cfg, env, explore_policy, seeds, segment, demo_reset)
+        workers_policy = make_workers_policy(cfg, explore_policy)
+        collector = make_collector(cfg, env, workers_policy or explore_policy, seeds, segment, demo_reset)
     return Components(
         env,
         eval_env,
@@ -285,6 +290,7 @@ def build(cfg: Config, segment: int = 0) -> Components:
         demo_metadata,
         curriculum,
         resumed,
+        workers_policy,
     )
 
 
@@ -317,6 +323,29 @@ def _worker_env(*args, **kwargs) -> EnvBase:
     """``make_fetch_env`` in a collector worker process, which also runs the policy: flush subnormals there."""
     flush_denormals()
     return make_fetch_env(*args, **kwargs)
+
+
+def make_workers_policy(cfg: Config, explore_policy: TensorDictSequential) -> TensorDictSequential | None:
+    """The policy the async and Ray collectors' workers take their weights from. Their copies run next to
+    their envs, on the CPU: with a learner on the CPU they read the learner's own exploring policy (None
+    here); with one elsewhere (``--train.device cuda``) a CPU copy of it, which :func:`refresh_workers_policy`
+    brings up to date before every handover (one device-to-host copy of the weights per cycle)."""
+    if cfg.train.collector == "sync" or not learner_off_cpu(cfg.train.device):
+        return None
+    return copy.deepcopy(explore_policy).to("cpu")
+
+
+def learner_off_cpu(device: str) -> bool:
+    """Whether the learner's networks are on another device than the collectors' workers (the CPU)."""
+    return torch.device(device).type != "cpu"
+
+
+def refresh_workers_policy(c: Components) -> None:
+    """Copies the learner's exploring policy (parameters and buffers: the networks, the normalisers'
+    statistics, the annealed random-action probability) into the workers' CPU copy, if the run has one."""
+    if c.workers_policy is not None:
+        with torch.no_grad():
+            TensorDict.from_module(c.workers_policy).update_(TensorDict.from_module(c.explore_policy))
 
 
 def make_collector(cfg: Config, env: EnvBase, policy, seeds: SeedTree, segment: int, demo_reset=None):

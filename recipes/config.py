@@ -640,11 +640,6 @@ def config_problems(cfg: Config) -> list[str]:
             f"{flag('log.resume')} {cfg.log.resume}: no run directory {Path(cfg.log.out_dir) / cfg.log.resume} "
             f"(runs are in {flag('log.out_dir')} {cfg.log.out_dir})"
         )
-    if valid("train.device", "train.collector") and cfg.train.collector != "sync" and cfg.train.device != "cpu":
-        problems.append(
-            f"{flag('train.collector')} {cfg.train.collector}: its workers' policy runs on the CPU; with "
-            f"{flag('train.device')} {cfg.train.device} use {flag('train.collector')} sync (the envs are on the CPU either way)"
-        )
     if valid("train.device"):
         try:
             device = torch.device(cfg.train.device)

@@ -25,7 +25,7 @@ import torch
 import tqdm
 import tyro
 
-from recipes.build import Components, build, resolve_precision, shutdown_collector
+from recipes.build import Components, build, refresh_workers_policy, resolve_precision, shutdown_collector
 from recipes.config import Config, ConfigError, flags_without_effect, flatten, given_flags
 from recipes.presets import presets
 from recipes.records import EpochStats, epoch_metrics, metrics_step, open_run, with_other
@@ -173,7 +173,8 @@ def _learn(cfg: Config, c: Components, autocast, timing: dict, updates: int) -> 
     """train.updates_per_step x the cycle's env steps gradient steps on relabelled batches (+ N_D demo rows),
     with a target update every agent.target_every of the run's gradient steps (``updates`` before this
     cycle); the sync collector's workers then get the new weights (async: the collector sends them itself
-    when it hands over the next batch, see recipes.build.make_collector)."""
+    when it hands over the next batch, see recipes.build.make_collector; a learner off the CPU first copies
+    them into the workers' CPU policy)."""
     terms = update(
         c.loss,
         c.optim,
@@ -185,6 +186,7 @@ def _learn(cfg: Config, c: Components, autocast, timing: dict, updates: int) -> 
         autocast=autocast,
         timing=timing,
     )
+    refresh_workers_policy(c)  # a learner off the CPU: its state into the workers' CPU copy, before they get it
     if c.collector is not None and cfg.train.collector != "async":
         c.collector.update_policy_weights_()
     return terms

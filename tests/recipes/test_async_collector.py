@@ -98,3 +98,29 @@ def test_runs_saved_before_the_loop_options_resume_as_they_ran():
     _check_resumable(old, {**given, "train.collector": "async"})  # how it is collected may change
     with pytest.raises(ValueError, match="train.precision: saved 'float32', given 'bfloat16'"):
         _check_resumable(old, {**given, "train.precision": "bfloat16"})
+
+
+def test_a_learner_off_the_cpu_feeds_the_worker_through_a_refreshed_cpu_copy(tmp_path, monkeypatch):
+    """With --train.device cuda the worker's weights come from a CPU copy of the exploring policy that the
+    learner refreshes after each cycle's updates. Forced here on the CPU, the run must be exactly the one in
+    which the worker reads the learner's own policy: a copy refreshed late, partly (the normalisers are
+    buffers) or never would collect other batches and learn other weights."""
+    import recipes.build as build_module
+
+    direct = main(_cfg(tmp_path / "a", precision="float32"))
+    copies, make_workers_policy = [], build_module.make_workers_policy
+
+    def recording(cfg, explore_policy):
+        copies.append(make_workers_policy(cfg, explore_policy))
+        return copies[-1]
+
+    monkeypatch.setattr(build_module, "learner_off_cpu", lambda device: True)
+    monkeypatch.setattr(build_module, "make_workers_policy", recording)
+    via_copy = main(_cfg(tmp_path / "b", precision="float32"))
+    assert len(copies) == 1 and copies[0] is not None
+    assert all(t.device.type == "cpu" for t in (*copies[0].parameters(), *copies[0].buffers()))
+    keys = ["eval/success_rate", "train/success_rate", "loss/value", "loss/actor", "train/q_value"]
+    assert [[h[k] for k in keys] for h in direct["history"]] == [[h[k] for k in keys] for h in via_copy["history"]]
+    wa = torch.load(tmp_path / "a" / "runs" / direct["run_id"] / "checkpoint.pt", weights_only=True)["loss"]
+    wb = torch.load(tmp_path / "b" / "runs" / via_copy["run_id"] / "checkpoint.pt", weights_only=True)["loss"]
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
