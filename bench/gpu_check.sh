@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Every GPU check of docs/performance.md in one go, for a machine with a CUDA GPU and the project's
-# environment (bash run.sh test --collect-only sets it up); about 10 minutes on one GPU and 16 cores:
+# environment (bash run.sh test --collect-only sets it up; not run on a GPU yet):
 #   bash bench/gpu_check.sh [OUT_DIR]          (default runs/gpu_check; PY=python to use another interpreter)
 # 1. the gpu-marked tests; 2. bench/update_speed.py on the CPU and the GPU (256 + 128, 1024 + 128 and
-# 4096 rows); 3. push-ours with a GPU learner for 2 epochs (10,000 env steps) fed by the async collector,
-# by one Ray worker and by one Ray worker per free core; it prints env steps/s and updates/s of each.
+# 4096 rows); 3. push-ours with a GPU learner for 2 epochs (10,000 env steps per collecting worker) fed by
+# the async collector, by one Ray worker and by one Ray worker per free core; prints env steps/s and
+# updates/s of each.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 out=${1:-runs/gpu_check}

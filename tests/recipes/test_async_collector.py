@@ -14,6 +14,7 @@ import dataclasses
 import pytest
 import torch
 
+import recipes.build as build_module
 from recipes.build import build, make_collector
 from recipes.config import Config
 from recipes.train import main
@@ -105,8 +106,6 @@ def test_a_learner_off_the_cpu_feeds_the_worker_through_a_refreshed_cpu_copy(tmp
     learner refreshes after each cycle's updates. Forced here on the CPU, the run must be exactly the one in
     which the worker reads the learner's own policy: a copy refreshed late, partly (the normalisers are
     buffers) or never would collect other batches and learn other weights."""
-    import recipes.build as build_module
-
     direct = main(_cfg(tmp_path / "a", precision="float32"))
     copies, make_workers_policy = [], build_module.make_workers_policy
 
