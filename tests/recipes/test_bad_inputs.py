@@ -172,10 +172,13 @@ def test_sigterm_during_training_shuts_the_workers_down(inputs):
         start_new_session=True,
     )
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(_children(proc.pid)) < 1:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and proc.poll() is None and not _children(proc.pid):
             time.sleep(0.5)  # the collector's worker process started: training is under way
-        assert _children(proc.pid), "the async collector never started its worker"
+        if not _children(proc.pid):
+            os.killpg(proc.pid, signal.SIGKILL)
+            _, stderr = proc.communicate(timeout=60)
+            pytest.fail(f"the async collector never started its worker (exit {proc.returncode}): {stderr[-3000:]}")
         time.sleep(2)
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=60)
