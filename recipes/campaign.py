@@ -45,7 +45,7 @@ import tyro
 
 from recipes.config import config_problems, default_demo_path, flag
 from recipes.presets import presets
-from torchrl_demo.record import DEFAULT_TRACKING_URI, mlflow_run_id
+from torchrl_demo.record import DEFAULT_TRACKING_URI, mlflow_client, mlflow_run_id
 from torchrl_demo.trainers import find_training_state, read_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]  # the checkout: trials run there (python -m recipes.train)
@@ -322,9 +322,7 @@ def _plan(run_dir: Path, tracking_uri: str) -> str:
         except FileNotFoundError:  # never opened its tracker
             mlflow_id = None
         if mlflow_id is not None:
-            import mlflow  # noqa: PLC0415 (heavy)
-
-            mlflow.MlflowClient(tracking_uri=tracking_uri).delete_run(mlflow_id)
+            mlflow_client(tracking_uri).delete_run(mlflow_id)
         shutil.rmtree(run_dir)
         return "train"
     return "evaluate" if epoch >= epochs else "resume"

@@ -48,7 +48,7 @@ from recipes.stats import wilson_interval
 from torchrl_demo.data import load_demo_set
 from torchrl_demo.envs import fetch_reward_fn, make_fetch_env
 from torchrl_demo.objectives import GoalDDPGLoss
-from torchrl_demo.record import DEFAULT_TRACKING_URI, mlflow_run_id
+from torchrl_demo.record import DEFAULT_TRACKING_URI, mlflow_client, mlflow_run_id
 from torchrl_demo.trainers import EVAL_TASKS, SELECTION_TASKS, evaluate, evaluate_from_states, read_checkpoint
 
 TASK_SETS = {"eval": EVAL_TASKS, "select": SELECTION_TASKS}
@@ -273,9 +273,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     paths = [Path(p) for p in args.checkpoints] + checkpoints_of(list(args.run), args.out_dir)
     client = None
     if args.log_to_run:
-        import mlflow  # noqa: PLC0415 (heavy; only --log-to-run needs it)
-
-        client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
+        client = mlflow_client(args.tracking_uri)
     results = []
     for path in paths:
         out = evaluate_checkpoint(path, args.episodes, tasks=args.tasks, num_envs=args.num_envs, parallel=args.parallel)

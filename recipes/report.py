@@ -57,7 +57,7 @@ import tyro  # noqa: E402
 
 from recipes.evaluate import evaluate_checkpoint, log_result  # noqa: E402
 from recipes.stats import bootstrap_median_interval  # noqa: E402
-from torchrl_demo.record import DEFAULT_TRACKING_URI  # noqa: E402
+from torchrl_demo.record import DEFAULT_TRACKING_URI, mlflow_client  # noqa: E402
 
 KEY = "eval/success_rate"
 THRESHOLDS = (0.5, 0.8, 0.9)
@@ -441,7 +441,7 @@ def cli(argv: list[str] | None = None) -> Args:
 
 def main(argv: list[str] | None = None) -> list[Path]:
     args = cli(argv)
-    client = mlflow.MlflowClient(tracking_uri=args.tracking_uri)
+    client = mlflow_client(args.tracking_uri)
     runs = collect_runs(client, args.group)
     if not runs:
         raise SystemExit(f"report: no finished runs with method/task tags in {args.tracking_uri}")

@@ -9,6 +9,8 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -94,6 +96,53 @@ def test_tracker_leaves_the_users_mlflow_state_and_environment_alone(tmp_path, m
         assert ours.data.tags["method"] == "ours" and ours.data.params == {"x": "1"}
     finally:
         mlflow.set_tracking_uri(previous_uri)
+
+
+OPEN_AT_ONCE = """
+import sys, time, warnings
+from pathlib import Path
+from torchrl_demo.record import MLflowLogger
+go, uri, log_dir = Path(sys.argv[1]), sys.argv[2], sys.argv[3]
+print("ready", flush=True)
+while not go.exists():
+    time.sleep(0.001)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    t = MLflowLogger("exp", uri, log_dir=log_dir)
+    online = t.online
+    t.log_metrics({"x": 1.0}, step=0)
+    t.shutdown()
+print("online" if online else "offline", [str(w.message)[:300] for w in caught if "MLflow" in str(w.message)], flush=True)
+"""
+
+
+def test_processes_that_open_a_new_sqlite_store_at_once_all_get_online(tmp_path):
+    """MLflow creates a new SQLite store's tables on first use; several runs starting together (two
+    trainings side by side on a new store) must not race there: every one logs to the store."""
+    uri, go, n = f"sqlite:///{tmp_path / 'new' / 'mlflow.db'}", tmp_path / "go", 4
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", OPEN_AT_ONCE, str(go), uri, str(tmp_path / "runs")],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=Path(__file__).resolve().parents[2],
+        )
+        for _ in range(n)
+    ]
+    try:
+        for p in procs:  # every process has imported everything: they open the store at the same moment
+            assert p.stdout.readline().strip() == "ready", p.communicate()[1][-2000:]
+        go.touch()
+        results = [p.communicate(timeout=120) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, (out, err) in zip(procs, results):
+        assert p.returncode == 0, err[-2000:]
+        assert out.strip() == "online []", out + err[-2000:]
+    client = mlflow.MlflowClient(uri)
+    assert len(client.search_runs([client.get_experiment_by_name("exp").experiment_id])) == n
 
 
 def test_crash_between_local_and_mlflow_write_does_not_duplicate_a_row(tmp_path, monkeypatch, sqlite_store):

@@ -46,6 +46,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+try:
+    import fcntl
+except ImportError:  # Windows: no flock
+    fcntl = None
+
 from torchrl.record.loggers import Logger
 from torchrl.record.loggers.common import _make_metrics_safe
 
@@ -53,7 +58,7 @@ from torchrl_demo.trainers import save_gif
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
-__all__ = ["DEFAULT_TRACKING_URI", "LocalRun", "MLflowLogger", "git_commit", "mlflow_run_id", "upload"]
+__all__ = ["DEFAULT_TRACKING_URI", "LocalRun", "MLflowLogger", "git_commit", "mlflow_client", "mlflow_run_id", "upload"]
 
 _BATCH = 200  # metrics per MLflow log_batch request (MLflow's limit is 1000)
 
@@ -341,7 +346,16 @@ def _connect(client, local: LocalRun, uri: str) -> _Remote:
     if run_id is not None:
         return _Remote(client, run_id, fresh=False)  # its first upload raises if the run is not there
     experiment = client.get_experiment_by_name(local.meta["experiment"])
-    exp_id = experiment.experiment_id if experiment is not None else client.create_experiment(local.meta["experiment"])
+    if experiment is None:
+        try:
+            exp_id = client.create_experiment(local.meta["experiment"])
+        except Exception:  # created by another process since the lookup
+            experiment = client.get_experiment_by_name(local.meta["experiment"])
+            if experiment is None:
+                raise
+            exp_id = experiment.experiment_id
+    else:
+        exp_id = experiment.experiment_id
     found = client.search_runs([exp_id], filter_string=f"tags.local_run_id = '{local.meta['run_id']}'", max_results=1)
     if found:
         remote = _Remote(client, found[0].info.run_id, fresh=False)
@@ -379,10 +393,33 @@ def _push_all(remote: _Remote, local: LocalRun, uri: str) -> dict[str, Any]:
     return out
 
 
-def _client(uri: str):
+def mlflow_client(uri: str):
+    """``mlflow.MlflowClient(tracking_uri=uri)``, safe for processes that open a new SQLite store at once.
+
+    MLflow creates a SQLite store's tables when a client first opens it; two processes doing that at the
+    same moment both try, and all but one fail ("table ... already exists"). For ``sqlite:///PATH`` the
+    client is created while holding an exclusive ``flock`` on ``PATH`` itself (created empty if missing,
+    which SQLite reads as an empty database); SQLite's own locks are of another kind and unaffected.
+    Other stores, and platforms without ``fcntl``, get the plain client.
+
+    Args:
+        uri: an MLflow tracking URI.
+
+    Returns:
+        The ``mlflow.MlflowClient``.
+    """
     import mlflow  # noqa: PLC0415 (heavy; needed only to upload)
 
-    return mlflow.MlflowClient(tracking_uri=uri)
+    path = uri[len("sqlite:///") :].split("?")[0] if uri.startswith("sqlite:///") else None
+    if path is None or fcntl is None or path in ("", ":memory:"):
+        return mlflow.MlflowClient(tracking_uri=uri)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "ab") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            return mlflow.MlflowClient(tracking_uri=uri)  # creates the tables (and migrates) if needed
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _probe(uri: str, timeout: float) -> None:
@@ -413,7 +450,7 @@ def upload(run_dir: str | Path, tracking_uri: str | None = None, *, probe_timeou
     local = LocalRun.open(run_dir)
     uri = tracking_uri or local.meta["tracking_uri"]
     _probe(uri, probe_timeout_s)
-    remote = _connect(_client(uri), local, uri)
+    remote = _connect(mlflow_client(uri), local, uri)
     out = _push_all(remote, local, uri)
     return {"run_id": local.meta["run_id"], "mlflow_run_id": remote.run_id, "tracking_uri": uri, **out}
 
@@ -502,7 +539,7 @@ class MLflowLogger(Logger):
         """Opens (or creates) the run directory and, if the store is reachable, the MLflow run."""
         client = None
         try:
-            client = _client(self.tracking_uri)
+            client = mlflow_client(self.tracking_uri)
         except Exception as err:  # noqa: BLE001 - an unusable store: go on offline
             self._failed(err, "opening the store")
         self._mlflow = client
@@ -601,7 +638,7 @@ class MLflowLogger(Logger):
         """Finds or creates the MLflow run and uploads what it lacks; False (offline) on any failure."""
         if self._mlflow is None:
             try:
-                self._mlflow = self.experiment = _client(self.tracking_uri)
+                self._mlflow = self.experiment = mlflow_client(self.tracking_uri)
             except Exception as err:  # noqa: BLE001
                 self._failed(err, what)
                 return False
